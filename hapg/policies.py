@@ -1,0 +1,217 @@
+"""MLP policies whose math runs in the Rust core (``hapg._core``).
+
+Both policies share one flat parameter vector θ laid out layer by layer: the weight matrix
+``W_l`` of shape ``(in, out)`` in row order, then its bias; the Gaussian's log-std comes last.
+
+Every batched method takes the flat batch format of the core:
+
+=========== ======================================= ======================================
+argument    shape                                   meaning
+=========== ======================================= ======================================
+``obs``     ``(N, obs_dim)`` float64                one row per step
+``actions`` ``(N, act_dim)`` float64 / ``(N,)`` int64 the action taken at that step
+``weights`` ``(N,)`` float64                        Ψ_h, the step's return minus baseline
+``lengths`` ``(n_traj,)`` int64, sum N              trajectories stored back to back
+``v``       ``(d,)`` float64                        a direction in parameter space
+=========== ======================================= ======================================
+
+Lists are turned into arrays; arrays of another dtype are refused with a ``ValueError``
+rather than converted silently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hapg import _core
+
+FloatArray = NDArray[np.float64]
+
+
+def _xavier_uniform_init(
+    sizes: Sequence[int], rng: np.random.Generator
+) -> list[FloatArray]:
+    """Xavier-uniform weights U(±sqrt(6 / (in + out))) and zero biases, layer by layer."""
+    parts: list[FloatArray] = []
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        bound = np.sqrt(6.0 / (fan_in + fan_out))
+        parts.append(rng.uniform(-bound, bound, size=fan_in * fan_out))
+        parts.append(np.zeros(fan_out))
+    return parts
+
+
+def _as_array(x: ArrayLike) -> Any:
+    """Arrays pass through untouched (the core checks their dtype); lists become arrays."""
+    return x if isinstance(x, np.ndarray) else np.asarray(x)
+
+
+class _MLPPolicy:
+    """What both policies share: θ, and the batched calls into the core."""
+
+    _core: _core.GaussianMLP | _core.CategoricalMLP
+
+    @property
+    def num_params(self) -> int:
+        """d, the number of parameters."""
+        return self._core.num_params
+
+    @property
+    def obs_dim(self) -> int:
+        """Observation width."""
+        return self._core.obs_dim
+
+    def get_params(self) -> FloatArray:
+        """A float64 copy of θ, shape (d,)."""
+        return self._core.get_params()
+
+    def set_params(self, theta: ArrayLike) -> None:
+        """Replace θ; it must be a finite float64 array of shape (d,)."""
+        self._core.set_params(_as_array(theta))
+
+    def log_prob(self, obs: ArrayLike, actions: ArrayLike) -> FloatArray:
+        """log π_θ(a_i | s_i) for every row, shape (N,)."""
+        return self._core.log_prob(_as_array(obs), _as_array(actions))
+
+    def grad(self, obs: ArrayLike, actions: ArrayLike, weights: ArrayLike) -> FloatArray:
+        """Σ_i w_i ∇_θ log π_θ(a_i | s_i), shape (d,): eq. (6) of the paper before the 1/|M|."""
+        return self._core.grad(_as_array(obs), _as_array(actions), _as_array(weights))
+
+    def hvp(
+        self, obs: ArrayLike, actions: ArrayLike, weights: ArrayLike, v: ArrayLike
+    ) -> FloatArray:
+        """Σ_i w_i ∇²_θ log π_θ(a_i | s_i) v, shape (d,), exact (one dual-number pass)."""
+        return self._core.hvp(
+            _as_array(obs), _as_array(actions), _as_array(weights), _as_array(v)
+        )
+
+    def hapg_terms(
+        self,
+        obs: ArrayLike,
+        actions: ArrayLike,
+        weights: ArrayLike,
+        lengths: ArrayLike,
+        v: ArrayLike,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The policy gradient and the HAPG correction of a batch, from one dual pass.
+
+        Returns ``(g, delta)`` with ``g = Σ_i w_i ∇ℓ_i`` and ``delta = Σ_τ Δ(θ; τ, v)``, where
+        eq. (14)–(15) of the paper give, for one trajectory τ with weights Ψ_h = w_h,
+        ``Δ(θ; τ, v) = (∇log p(τ; θ)·v) Σ_{h∈τ} Ψ_h ∇ℓ_h + Σ_{h∈τ} Ψ_h ∇²ℓ_h v``.
+        Both are sums; dividing by the number of trajectories is the caller's choice.
+        """
+        return self._core.hapg_terms(
+            _as_array(obs),
+            _as_array(actions),
+            _as_array(weights),
+            _as_array(lengths),
+            _as_array(v),
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"args": self._init_args(), "params": self.get_params()}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._core = self._new_core(*state["args"])
+        self.set_params(state["params"])
+
+    def _init_args(self) -> tuple[Any, ...]:
+        raise NotImplementedError
+
+    def _new_core(self, *args: Any) -> Any:
+        raise NotImplementedError
+
+
+class GaussianMLPPolicy(_MLPPolicy):
+    """Diagonal Gaussian policy: a tanh MLP gives the mean, a state-independent log-std λ.
+
+    log π(a | s) = −½ Σ_j ((a_j − μ_j(s)) e^{−λ_j})² − Σ_j λ_j − (k/2) log 2π.
+
+    Weights start Xavier-uniform from ``seed``, biases at zero and λ at ``log(init_std)``.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: Sequence[int] = (64, 64),
+        init_std: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        if not np.isfinite(init_std) or init_std <= 0:
+            raise ValueError(f"init_std: expected a positive finite number, got {init_std!r}")
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self._core = self._new_core(obs_dim, act_dim, self.hidden_sizes)
+        rng = np.random.default_rng(seed)
+        sizes = (obs_dim, *self.hidden_sizes, act_dim)
+        log_std = np.full(act_dim, np.log(init_std))
+        self.set_params(np.concatenate([*_xavier_uniform_init(sizes, rng), log_std]))
+
+    @property
+    def act_dim(self) -> int:
+        """Action width k."""
+        return self._core.act_dim
+
+    def mode(self, obs: ArrayLike) -> FloatArray:
+        """The mean action: shape (act_dim,) for one observation, (N, act_dim) for a batch."""
+        return self._core.mode(_as_array(obs))
+
+    def sample(self, obs: ArrayLike, rng: np.random.Generator) -> FloatArray:
+        """μ(s) + e^λ ⊙ z with z ~ N(0, I) drawn from ``rng``; shaped like :meth:`mode`."""
+        obs = _as_array(obs)
+        noise = rng.standard_normal((*obs.shape[:-1], self._core.act_dim))
+        return self._core.sample(obs, noise)
+
+    def _init_args(self) -> tuple[Any, ...]:
+        return (self.obs_dim, self.act_dim, self.hidden_sizes)
+
+    def _new_core(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> Any:
+        return _core.GaussianMLP(obs_dim, act_dim, list(hidden))
+
+
+class CategoricalMLPPolicy(_MLPPolicy):
+    """Categorical policy whose logits come from a tanh MLP.
+
+    log π(a | s) = o_a(s) − logsumexp(o(s)). Weights start Xavier-uniform from ``seed`` and
+    biases at zero.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        hidden_sizes: Sequence[int] = (64, 64),
+        seed: int = 0,
+    ) -> None:
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self._core = self._new_core(obs_dim, n_actions, self.hidden_sizes)
+        rng = np.random.default_rng(seed)
+        sizes = (obs_dim, *self.hidden_sizes, n_actions)
+        self.set_params(np.concatenate(_xavier_uniform_init(sizes, rng)))
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions."""
+        return self._core.n_actions
+
+    def probs(self, obs: ArrayLike) -> FloatArray:
+        """Action probabilities, shape (N, n_actions)."""
+        return self._core.probs(_as_array(obs))
+
+    def mode(self, obs: ArrayLike) -> Any:
+        """The most likely action: an int for one observation, int64 (N,) for a batch."""
+        return self._core.mode(_as_array(obs))
+
+    def sample(self, obs: ArrayLike, rng: np.random.Generator) -> Any:
+        """An action drawn with one uniform from ``rng`` per observation (inverse CDF)."""
+        obs = _as_array(obs)
+        return self._core.sample(obs, rng.random(obs.shape[:-1]))
+
+    def _init_args(self) -> tuple[Any, ...]:
+        return (self.obs_dim, self.n_actions, self.hidden_sizes)
+
+    def _new_core(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> Any:
+        return _core.CategoricalMLP(obs_dim, n_actions, list(hidden))

@@ -1,0 +1,462 @@
+//! A policy (MLP + action head) and its batched calls over flat trajectory batches.
+//!
+//! The batch format is garage's EpisodeBatch (design.md §1):
+//!
+//! | argument  | shape                               | meaning                                   |
+//! |-----------|-------------------------------------|-------------------------------------------|
+//! | `obs`     | `(N, obs_dim)` f64, C order         | one row per step                          |
+//! | `actions` | `(N, act_dim)` f64, or `(N,)` index | the action taken at that step             |
+//! | `weights` | `(N,)` f64                          | Ψ_h for that step (return minus baseline) |
+//! | `lengths` | `(n_traj,)`, positive, sum `N`      | trajectories stored back to back          |
+//! | `v`, θ    | `(d,)` f64                          | flat layout of design.md                  |
+//!
+//! Every public method checks its input and returns [`Error`] instead of panicking.
+
+use crate::error::{check_finite, shape_str, Error, Result};
+use crate::mlp::Mlp;
+use crate::parallel::{map_chunks, sum_over_chunks};
+use crate::policy::{Categorical, Gaussian, Head};
+use std::ops::Range;
+
+/// An MLP followed by an action distribution. θ holds the MLP's parameters, then the head's.
+#[derive(Debug, Clone)]
+pub struct Policy<H: Head> {
+    mlp: Mlp,
+    head: H,
+}
+
+/// A Gaussian MLP policy.
+pub type GaussianPolicy = Policy<Gaussian>;
+/// A categorical MLP policy.
+pub type CategoricalPolicy = Policy<Categorical>;
+
+impl GaussianPolicy {
+    /// Gaussian policy with layers `[obs_dim, hidden…, act_dim]` and a log-std per action.
+    pub fn gaussian(obs_dim: usize, hidden: &[usize], act_dim: usize) -> Result<Self> {
+        Policy::with_head(obs_dim, hidden, Gaussian::new(act_dim), act_dim)
+    }
+}
+
+impl CategoricalPolicy {
+    /// Categorical policy with layers `[obs_dim, hidden…, n_actions]` giving the logits.
+    pub fn categorical(obs_dim: usize, hidden: &[usize], n_actions: usize) -> Result<Self> {
+        Policy::with_head(obs_dim, hidden, Categorical::new(n_actions), n_actions)
+    }
+
+    /// Softmax probabilities `(N, n_actions)`, row-major, for `obs` `(N, obs_dim)`.
+    pub fn probs(&self, theta: &[f64], obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
+        self.check_theta("theta", theta)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        let m = self.head.out_dim();
+        let mut probs = vec![0.0; n * m];
+        for range in crate::parallel::chunks(n) {
+            let outs = self.mlp.forward(
+                theta,
+                &obs[range.start * self.obs_dim()..range.end * self.obs_dim()],
+                range.len(),
+            );
+            let logits = outs.last().map(Vec::as_slice).unwrap_or(&[]);
+            for (j, row) in probs[range.start * m..range.end * m]
+                .chunks_exact_mut(m)
+                .enumerate()
+            {
+                crate::policy::softmax(&logits[j * m..(j + 1) * m], row);
+            }
+        }
+        Ok(probs)
+    }
+}
+
+impl<H: Head> Policy<H> {
+    fn with_head(obs_dim: usize, hidden: &[usize], head: H, out_dim: usize) -> Result<Self> {
+        if obs_dim == 0 || out_dim == 0 {
+            return Err(Error::Architecture(format!(
+                "obs_dim and the action count must be at least 1, got obs_dim={obs_dim}, actions={out_dim}"
+            )));
+        }
+        if hidden.contains(&0) {
+            return Err(Error::Architecture(format!(
+                "hidden_sizes: every layer needs at least 1 unit, got {hidden:?}"
+            )));
+        }
+        let mut sizes = vec![obs_dim];
+        sizes.extend_from_slice(hidden);
+        sizes.push(out_dim);
+        Ok(Policy {
+            mlp: Mlp::new(&sizes)?,
+            head,
+        })
+    }
+
+    /// d, the length of θ.
+    pub fn num_params(&self) -> usize {
+        self.mlp.num_params() + self.head.num_extra()
+    }
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.mlp.in_dim()
+    }
+    /// The action distribution.
+    pub fn head(&self) -> &H {
+        &self.head
+    }
+    /// Multiply-adds per sample of one forward pass.
+    pub fn macs_per_sample(&self) -> usize {
+        self.mlp.macs_per_sample()
+    }
+
+    /// Checks that `theta` (or any vector in θ's layout, named `arg`) has length d and is finite.
+    pub fn check_theta(&self, arg: &'static str, theta: &[f64]) -> Result<()> {
+        if theta.len() != self.num_params() {
+            return Err(Error::Shape {
+                arg,
+                expected: format!("({},)", self.num_params()),
+                got: format!("({},)", theta.len()),
+            });
+        }
+        check_finite(arg, theta)
+    }
+
+    /// Checks `obs` of shape `obs_shape` against `(N, obs_dim)` and returns N.
+    pub fn check_obs(&self, obs: &[f64], obs_shape: &[usize]) -> Result<usize> {
+        match obs_shape {
+            [n, d] if *d == self.obs_dim() && obs.len() == n * d => {
+                check_finite("obs", obs)?;
+                Ok(*n)
+            }
+            _ => Err(Error::Shape {
+                arg: "obs",
+                expected: format!("(N, {})", self.obs_dim()),
+                got: shape_str(obs_shape),
+            }),
+        }
+    }
+
+    fn check_vector(arg: &'static str, x: &[f64], shape: &[usize], n: usize) -> Result<()> {
+        if shape != [n] || x.len() != n {
+            return Err(Error::Shape {
+                arg,
+                expected: format!("({n},)"),
+                got: shape_str(shape),
+            });
+        }
+        check_finite(arg, x)
+    }
+
+    fn split<'a>(&self, theta: &'a [f64]) -> (&'a [f64], &'a [f64]) {
+        theta.split_at(self.mlp.num_params())
+    }
+
+    fn rows<'a>(&self, obs: &'a [f64], r: &Range<usize>) -> &'a [f64] {
+        &obs[r.start * self.obs_dim()..r.end * self.obs_dim()]
+    }
+
+    fn acts<'a>(&self, actions: &'a [H::Action], r: &Range<usize>) -> &'a [H::Action] {
+        let w = self.head.action_width();
+        &actions[r.start * w..r.end * w]
+    }
+
+    /// Raw MLP output `(N, out_dim)` row-major (the Gaussian mean, or the logits).
+    pub fn output(&self, theta: &[f64], obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
+        self.check_theta("theta", theta)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        let parts = map_chunks(n, |r| {
+            let mut outs = self.mlp.forward(theta, self.rows(obs, &r), r.len());
+            outs.pop().unwrap_or_default()
+        });
+        Ok(parts.concat())
+    }
+
+    /// `ℓ_i = log π_θ(a_i | s_i)` for every row.
+    pub fn log_prob(
+        &self,
+        theta: &[f64],
+        obs: &[f64],
+        obs_shape: &[usize],
+        actions: &[H::Action],
+    ) -> Result<Vec<f64>> {
+        self.check_theta("theta", theta)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        let (theta_mlp, extra) = self.split(theta);
+        let parts = map_chunks(n, |r| {
+            let outs = self.mlp.forward(theta_mlp, self.rows(obs, &r), r.len());
+            let mut lp = vec![0.0; r.len()];
+            self.head.log_prob(
+                outs.last().expect("an MLP has a layer"),
+                extra,
+                self.acts(actions, &r),
+                &mut lp,
+            );
+            lp
+        });
+        Ok(parts.concat())
+    }
+
+    /// `g = Σ_i w_i ∇ℓ_i`, shape (d,): eq. (6) of the paper, before the 1/|M|.
+    pub fn grad(
+        &self,
+        theta: &[f64],
+        obs: &[f64],
+        obs_shape: &[usize],
+        actions: &[H::Action],
+        weights: &[f64],
+        weights_shape: &[usize],
+    ) -> Result<Vec<f64>> {
+        self.check_theta("theta", theta)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        Self::check_vector("weights", weights, weights_shape, n)?;
+        let (theta_mlp, extra) = self.split(theta);
+        let d_mlp = self.mlp.num_params();
+        Ok(sum_over_chunks(n, self.num_params(), |r, acc| {
+            let x = self.rows(obs, &r);
+            let outs = self.mlp.forward(theta_mlp, x, r.len());
+            let mut adj = vec![0.0; self.head.out_dim() * r.len()];
+            let (acc_mlp, acc_extra) = acc.split_at_mut(d_mlp);
+            self.head.seed(
+                outs.last().expect("an MLP has a layer"),
+                extra,
+                self.acts(actions, &r),
+                &weights[r.clone()],
+                &mut adj,
+                acc_extra,
+            );
+            self.mlp
+                .backward(theta_mlp, x, r.len(), &outs, adj, acc_mlp);
+        }))
+    }
+
+    /// `Σ_i w_i ∇²ℓ_i v`, shape (d,): the second term of eq. (14) times v, by one dual pass.
+    #[allow(clippy::too_many_arguments)]
+    pub fn hvp(
+        &self,
+        theta: &[f64],
+        obs: &[f64],
+        obs_shape: &[usize],
+        actions: &[H::Action],
+        weights: &[f64],
+        weights_shape: &[usize],
+        v: &[f64],
+    ) -> Result<Vec<f64>> {
+        self.check_theta("theta", theta)?;
+        self.check_theta("v", v)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        Self::check_vector("weights", weights, weights_shape, n)?;
+        let d = self.num_params();
+        let sums = sum_over_chunks(n, 2 * d, |r, acc| {
+            let trace = self.dual_forward(theta, v, obs, actions, &r);
+            let zeros = vec![0.0; r.len()];
+            self.dual_backward(
+                theta,
+                v,
+                obs,
+                actions,
+                &r,
+                &trace,
+                &weights[r.clone()],
+                &zeros,
+                acc,
+            );
+        });
+        Ok(sums[d..].to_vec())
+    }
+
+    /// `(g, δ)` with `g = Σ_i w_i ∇ℓ_i` and `δ = Σ_τ Δ(θ; τ, v)`, where eq. (15) for one
+    /// trajectory reads `Δ(θ; τ, v) = (∇log p(τ; θ)·v) g(θ; τ) + ∇²Φ(θ; τ) v`.
+    ///
+    /// Computed as design.md §1 says: a dual forward pass gives `t_h = ∇ℓ_h·v` for every step;
+    /// `c_τ = Σ_{h∈τ} t_h`; a dual reverse pass seeded with `w_h + ε c_{τ(h)} w_h` returns `g` as
+    /// its value and `δ` as its tangent.
+    #[allow(clippy::too_many_arguments)]
+    pub fn hapg_terms(
+        &self,
+        theta: &[f64],
+        obs: &[f64],
+        obs_shape: &[usize],
+        actions: &[H::Action],
+        weights: &[f64],
+        weights_shape: &[usize],
+        lengths: &[i64],
+        v: &[f64],
+    ) -> Result<(Vec<f64>, Vec<f64>)> {
+        self.check_theta("theta", theta)?;
+        self.check_theta("v", v)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        Self::check_vector("weights", weights, weights_shape, n)?;
+        check_lengths(lengths, n)?;
+        // Pass 1: dual forward, kept per chunk for pass 2.
+        let traces = map_chunks(n, |r| self.dual_forward(theta, v, obs, actions, &r));
+        // c_τ = ∇log p(τ; θ)·v, summed in step order; the tangent seed of step h is c_{τ(h)} w_h.
+        let mut seed_dot = vec![0.0; n];
+        let mut start = 0;
+        for &len in lengths {
+            let steps = start..start + len as usize;
+            let c: f64 = steps
+                .clone()
+                .map(|h| traces[h / crate::parallel::CHUNK].lp_dot[h % crate::parallel::CHUNK])
+                .sum();
+            steps.clone().for_each(|h| seed_dot[h] = c * weights[h]);
+            start = steps.end;
+        }
+        // Pass 2: dual reverse.
+        let d = self.num_params();
+        let sums = sum_over_chunks(n, 2 * d, |r, acc| {
+            let trace = &traces[r.start / crate::parallel::CHUNK];
+            self.dual_backward(
+                theta,
+                v,
+                obs,
+                actions,
+                &r,
+                trace,
+                &weights[r.clone()],
+                &seed_dot[r.clone()],
+                acc,
+            );
+        });
+        let (g, delta) = sums.split_at(d);
+        Ok((g.to_vec(), delta.to_vec()))
+    }
+
+    fn dual_forward(
+        &self,
+        theta: &[f64],
+        v: &[f64],
+        obs: &[f64],
+        actions: &[H::Action],
+        r: &Range<usize>,
+    ) -> DualTrace {
+        let (theta_mlp, extra) = self.split(theta);
+        let (v_mlp, extra_dot) = self.split(v);
+        let outs = self
+            .mlp
+            .dual_forward(theta_mlp, v_mlp, self.rows(obs, r), r.len());
+        let mut lp = vec![0.0; r.len()];
+        let mut lp_dot = vec![0.0; r.len()];
+        self.head.dual_log_prob(
+            outs.last().expect("an MLP has a layer"),
+            extra,
+            extra_dot,
+            self.acts(actions, r),
+            &mut lp,
+            &mut lp_dot,
+        );
+        DualTrace { outs, lp_dot }
+    }
+
+    /// Adds the value of ∂f/∂θ into `acc[..d]` and its tangent into `acc[d..]`, for
+    /// `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)` over the chunk `r`.
+    #[allow(clippy::too_many_arguments)]
+    fn dual_backward(
+        &self,
+        theta: &[f64],
+        v: &[f64],
+        obs: &[f64],
+        actions: &[H::Action],
+        r: &Range<usize>,
+        trace: &DualTrace,
+        s: &[f64],
+        s_dot: &[f64],
+        acc: &mut [f64],
+    ) {
+        let (theta_mlp, extra) = self.split(theta);
+        let (v_mlp, extra_dot) = self.split(v);
+        let d = self.num_params();
+        let d_mlp = self.mlp.num_params();
+        let (acc_val, acc_tan) = acc.split_at_mut(d);
+        let (val_mlp, val_extra) = acc_val.split_at_mut(d_mlp);
+        let (tan_mlp, tan_extra) = acc_tan.split_at_mut(d_mlp);
+        let mut adj = vec![0.0; 2 * self.head.out_dim() * r.len()];
+        self.head.dual_seed(
+            trace.outs.last().expect("an MLP has a layer"),
+            extra,
+            extra_dot,
+            self.acts(actions, r),
+            s,
+            s_dot,
+            &mut adj,
+            val_extra,
+            tan_extra,
+        );
+        self.mlp.dual_backward(
+            theta_mlp,
+            v_mlp,
+            self.rows(obs, r),
+            r.len(),
+            &trace.outs,
+            adj,
+            val_mlp,
+            tan_mlp,
+        );
+    }
+}
+
+/// What pass 1 keeps of a chunk: the dual activations and `t_h = ∇ℓ_h · v`.
+struct DualTrace {
+    outs: Vec<Vec<f64>>,
+    lp_dot: Vec<f64>,
+}
+
+/// Checks that every trajectory length is positive and that they add up to `n`.
+pub fn check_lengths(lengths: &[i64], n: usize) -> Result<()> {
+    if let Some(i) = lengths.iter().position(|&l| l <= 0) {
+        return Err(Error::Lengths(format!(
+            "entry {i} is {}, every trajectory needs at least one step",
+            lengths[i]
+        )));
+    }
+    let total: i128 = lengths.iter().map(|&l| l as i128).sum();
+    if total != n as i128 {
+        return Err(Error::Lengths(format!(
+            "they add up to {total}, but the batch has N = {n} rows"
+        )));
+    }
+    Ok(())
+}
+
+/// Checks discrete actions against `0..n_actions` and converts them to indices.
+pub fn check_discrete_actions(
+    actions: &[i64],
+    shape: &[usize],
+    n: usize,
+    n_actions: usize,
+) -> Result<Vec<usize>> {
+    if shape != [n] {
+        return Err(Error::Shape {
+            arg: "actions",
+            expected: format!("({n},)"),
+            got: shape_str(shape),
+        });
+    }
+    actions
+        .iter()
+        .enumerate()
+        .map(|(index, &value)| {
+            if value >= 0 && (value as u64) < n_actions as u64 {
+                Ok(value as usize)
+            } else {
+                Err(Error::ActionOutOfRange {
+                    index,
+                    value,
+                    n_actions,
+                })
+            }
+        })
+        .collect()
+}
+
+/// Checks continuous actions against `(n, act_dim)` and finiteness.
+pub fn check_continuous_actions(
+    actions: &[f64],
+    shape: &[usize],
+    n: usize,
+    act_dim: usize,
+) -> Result<()> {
+    if shape != [n, act_dim] || actions.len() != n * act_dim {
+        return Err(Error::Shape {
+            arg: "actions",
+            expected: format!("({n}, {act_dim})"),
+            got: shape_str(shape),
+        });
+    }
+    check_finite("actions", actions)
+}

@@ -1,0 +1,19 @@
+//! hapg_core: exact policy log-probs, gradients, Hessian-vector products and the Hessian-aided
+//! policy-gradient correction of Shen et al. (ICML 2019), over flat batches of trajectories.
+//!
+//! - [`mlp`]: the tanh MLP on chunks of samples, with real and dual-number passes;
+//! - [`policy`]: the Gaussian and categorical heads;
+//! - [`batch`]: a policy and its checked, batched calls;
+//! - [`parallel`]: the thread pool and the fixed chunking that keeps results bitwise stable.
+#![deny(missing_docs)]
+
+pub mod batch;
+pub mod error;
+pub mod mlp;
+pub mod parallel;
+pub mod policy;
+#[cfg(feature = "python")]
+mod python;
+
+pub use batch::{CategoricalPolicy, GaussianPolicy, Policy};
+pub use error::{Error, Result};

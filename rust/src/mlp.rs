@@ -1,0 +1,336 @@
+//! The tanh multilayer perceptron shared by both policies, on a chunk of `n` samples at a time.
+//!
+//! Samples are columns: a chunk's activations are column-major `(width, n)` buffers, so an
+//! observation batch `(N, obs_dim)` in C order is already `(obs_dim, N)` here, with no copy.
+//! θ stores each weight matrix `W_l` of shape `(in, out)` in row order, which is the same memory
+//! as `W_lᵀ` `(out, in)` in column order; the forward pass is `Z = W_lᵀ A + b_l`.
+//!
+//! The dual-number passes (design.md §1) carry a tangent along `v` beside every value:
+//! - a dual activation buffer is `(width, 2n)`: the values in columns `0..n`, the tangents in
+//!   `n..2n`, so one GEMM with `W_lᵀ` moves both;
+//! - a dual adjoint buffer is `(width, 2n)` the other way round, tangents first, so that the
+//!   tangent of `∂/∂W_lᵀ` is the single product `[Ġ | G] · [A | Ȧ]ᵀ = Ġ Aᵀ + G Ȧᵀ`.
+
+use crate::error::{Error, Result};
+
+/// A read-only column-major matrix in a slice, with any strides (a transposed view has row
+/// stride > 1 and column stride 1).
+#[derive(Clone, Copy)]
+struct View<'a> {
+    data: &'a [f64],
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+/// Column-major `(rows, cols)` view of `data`.
+fn view(data: &[f64], rows: usize, cols: usize) -> View<'_> {
+    assert!(data.len() >= rows * cols, "view larger than its buffer");
+    View {
+        data,
+        rows,
+        cols,
+        row_stride: 1,
+        col_stride: rows,
+    }
+}
+
+/// View of the transpose of the column-major `(rows, cols)` matrix in `data`: shape `(cols, rows)`.
+fn view_t(data: &[f64], rows: usize, cols: usize) -> View<'_> {
+    assert!(data.len() >= rows * cols, "view larger than its buffer");
+    View {
+        data,
+        rows: cols,
+        cols: rows,
+        row_stride: rows,
+        col_stride: 1,
+    }
+}
+
+/// `c = alpha · a · b + beta · c`, with `c` column-major `(a.rows, b.cols)`.
+///
+/// This is matrixmultiply's dgemm, the kernel nalgebra runs for its own dynamic f64 products.
+/// hapg calls it directly: nalgebra's fallback for matrices with a side of 5 or less indexes
+/// strided (transposed) views out of bounds (nalgebra 0.35, `blas_uninit.rs`, `axcpy_uninit`).
+fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
+    assert!(
+        a.cols == b.rows && c.len() >= a.rows * b.cols,
+        "gemm: shapes do not match"
+    );
+    if a.rows == 0 || b.cols == 0 {
+        return;
+    }
+    // SAFETY: the asserts above and in `view`/`view_t` keep every index of the three matrices,
+    // (rows − 1)·row_stride + (cols − 1)·col_stride, inside its slice; `c` does not alias `a`
+    // or `b` because it is borrowed mutably.
+    unsafe {
+        matrixmultiply::dgemm(
+            a.rows,
+            a.cols,
+            b.cols,
+            alpha,
+            a.data.as_ptr(),
+            a.row_stride as isize,
+            a.col_stride as isize,
+            b.data.as_ptr(),
+            b.row_stride as isize,
+            b.col_stride as isize,
+            beta,
+            c.as_mut_ptr(),
+            1,
+            a.rows as isize,
+        );
+    }
+}
+
+/// Where one layer's parameters sit in θ.
+#[derive(Debug, Clone, Copy)]
+struct Layer {
+    fan_in: usize,
+    fan_out: usize,
+    /// Offset of `W` (fan_in × fan_out, row order); the bias follows it.
+    offset: usize,
+}
+
+impl Layer {
+    fn weights<'a>(&self, theta: &'a [f64]) -> &'a [f64] {
+        &theta[self.offset..self.offset + self.fan_in * self.fan_out]
+    }
+    fn bias<'a>(&self, theta: &'a [f64]) -> &'a [f64] {
+        let start = self.offset + self.fan_in * self.fan_out;
+        &theta[start..start + self.fan_out]
+    }
+    fn num_params(&self) -> usize {
+        self.fan_in * self.fan_out + self.fan_out
+    }
+}
+
+/// A tanh MLP with a linear output layer; `sizes = [in, hidden…, out]`.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Layer>,
+    num_params: usize,
+}
+
+impl Mlp {
+    /// Builds the layout for `sizes = [in, hidden…, out]`; every size must be at least 1.
+    pub fn new(sizes: &[usize]) -> Result<Self> {
+        if sizes.len() < 2 || sizes.contains(&0) {
+            return Err(Error::Architecture(format!(
+                "layer sizes must all be at least 1, got {sizes:?}"
+            )));
+        }
+        let mut layers = Vec::with_capacity(sizes.len() - 1);
+        let mut offset = 0;
+        for pair in sizes.windows(2) {
+            let layer = Layer {
+                fan_in: pair[0],
+                fan_out: pair[1],
+                offset,
+            };
+            offset += layer.num_params();
+            layers.push(layer);
+        }
+        Ok(Mlp {
+            layers,
+            num_params: offset,
+        })
+    }
+
+    /// Number of MLP parameters (weights and biases of every layer).
+    pub fn num_params(&self) -> usize {
+        self.num_params
+    }
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.layers[0].fan_in
+    }
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.layers[self.layers.len() - 1].fan_out
+    }
+    /// Multiply-adds per sample of one forward pass (for FLOP counts in benchmarks).
+    pub fn macs_per_sample(&self) -> usize {
+        self.layers.iter().map(|l| l.fan_in * l.fan_out).sum()
+    }
+
+    /// Forward pass on `x` `(in, n)`. Returns each layer's output, `(fan_out, n)`:
+    /// tanh for hidden layers, linear for the last one.
+    pub fn forward(&self, theta: &[f64], x: &[f64], n: usize) -> Vec<Vec<f64>> {
+        let mut outs: Vec<Vec<f64>> = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let input = if l == 0 { x } else { &outs[l - 1] };
+            let mut z = vec![0.0; layer.fan_out * n];
+            let wt = view(layer.weights(theta), layer.fan_out, layer.fan_in);
+            gemm(&mut z, 1.0, &wt, &view(input, layer.fan_in, n), 0.0);
+            add_bias(&mut z, layer.bias(theta));
+            if l + 1 < self.layers.len() {
+                z.iter_mut().for_each(|v| *v = v.tanh());
+            }
+            outs.push(z);
+        }
+        outs
+    }
+
+    /// Reverse pass. `outs` comes from [`Mlp::forward`]; `adj_out` `(out, n)` holds ∂f/∂(output)
+    /// and is consumed. Adds ∂f/∂θ_mlp into `grad`.
+    pub fn backward(
+        &self,
+        theta: &[f64],
+        x: &[f64],
+        n: usize,
+        outs: &[Vec<f64>],
+        adj_out: Vec<f64>,
+        grad: &mut [f64],
+    ) {
+        let mut adj = adj_out;
+        for (l, layer) in self.layers.iter().enumerate().rev() {
+            let (fi, fo) = (layer.fan_in, layer.fan_out);
+            let input = if l == 0 { x } else { &outs[l - 1] };
+            let (gw, gb) =
+                grad[layer.offset..layer.offset + layer.num_params()].split_at_mut(fi * fo);
+            // ∂/∂W_lᵀ += G Aᵀ
+            gemm(gw, 1.0, &view(&adj, fo, n), &view_t(input, fi, n), 1.0);
+            add_row_sums(gb, &adj, fo, n);
+            if l > 0 {
+                // G_A = W_l G, then through tanh: ⊙ (1 − A²)
+                let mut prev = vec![0.0; fi * n];
+                gemm(
+                    &mut prev,
+                    1.0,
+                    &view_t(layer.weights(theta), fo, fi),
+                    &view(&adj, fo, n),
+                    0.0,
+                );
+                for (g, a) in prev.iter_mut().zip(input) {
+                    *g *= 1.0 - a * a;
+                }
+                adj = prev;
+            }
+        }
+    }
+
+    /// Dual forward pass at θ + εv on `x` `(in, n)`. Returns each layer's output as a dual
+    /// buffer `(fan_out, 2n)` = `[value | tangent]`.
+    pub fn dual_forward(&self, theta: &[f64], v: &[f64], x: &[f64], n: usize) -> Vec<Vec<f64>> {
+        let mut outs: Vec<Vec<f64>> = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (fi, fo) = (layer.fan_in, layer.fan_out);
+            let mut z = vec![0.0; fo * 2 * n];
+            let wt = view(layer.weights(theta), fo, fi);
+            let wt_dot = view(layer.weights(v), fo, fi);
+            if l == 0 {
+                // The input does not depend on θ: Z = Wᵀx, Ż = Ẇᵀx.
+                let (z_val, z_tan) = z.split_at_mut(fo * n);
+                gemm(z_val, 1.0, &wt, &view(x, fi, n), 0.0);
+                gemm(z_tan, 1.0, &wt_dot, &view(x, fi, n), 0.0);
+            } else {
+                // [Z | Ż] = Wᵀ [A | Ȧ], then Ż += Ẇᵀ A.
+                let input = &outs[l - 1];
+                gemm(&mut z, 1.0, &wt, &view(input, fi, 2 * n), 0.0);
+                gemm(
+                    &mut z[fo * n..],
+                    1.0,
+                    &wt_dot,
+                    &view(&input[..fi * n], fi, n),
+                    1.0,
+                );
+            }
+            let (z_val, z_tan) = z.split_at_mut(fo * n);
+            add_bias(z_val, layer.bias(theta));
+            add_bias(z_tan, layer.bias(v));
+            if l + 1 < self.layers.len() {
+                // Y = tanh Z, Ẏ = (1 − Y²) Ż
+                for (y, y_dot) in z_val.iter_mut().zip(z_tan.iter_mut()) {
+                    *y = y.tanh();
+                    *y_dot *= 1.0 - *y * *y;
+                }
+            }
+            outs.push(z);
+        }
+        outs
+    }
+
+    /// Dual reverse pass. `outs` comes from [`Mlp::dual_forward`]; `adj_out` `(out, 2n)` is the
+    /// dual adjoint of the output, `[tangent | value]`, and is consumed. Adds the value of ∂f/∂θ_mlp
+    /// into `grad` and its tangent into `grad_dot`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dual_backward(
+        &self,
+        theta: &[f64],
+        v: &[f64],
+        x: &[f64],
+        n: usize,
+        outs: &[Vec<f64>],
+        adj_out: Vec<f64>,
+        grad: &mut [f64],
+        grad_dot: &mut [f64],
+    ) {
+        let mut adj = adj_out;
+        for (l, layer) in self.layers.iter().enumerate().rev() {
+            let (fi, fo) = (layer.fan_in, layer.fan_out);
+            let span = layer.offset..layer.offset + layer.num_params();
+            let (gw, gb) = grad[span.clone()].split_at_mut(fi * fo);
+            let (gw_dot, gb_dot) = grad_dot[span].split_at_mut(fi * fo);
+            let (adj_tan, adj_val) = adj.split_at(fo * n);
+            if l == 0 {
+                let xt = view_t(x, fi, n);
+                gemm(gw, 1.0, &view(adj_val, fo, n), &xt, 1.0);
+                gemm(gw_dot, 1.0, &view(adj_tan, fo, n), &xt, 1.0);
+            } else {
+                let input = &outs[l - 1];
+                // value: G Aᵀ; tangent: Ġ Aᵀ + G Ȧᵀ = [Ġ | G] · [A | Ȧ]ᵀ
+                gemm(
+                    gw,
+                    1.0,
+                    &view(adj_val, fo, n),
+                    &view_t(&input[..fi * n], fi, n),
+                    1.0,
+                );
+                gemm(
+                    gw_dot,
+                    1.0,
+                    &view(&adj, fo, 2 * n),
+                    &view_t(input, fi, 2 * n),
+                    1.0,
+                );
+            }
+            add_row_sums(gb, adj_val, fo, n);
+            add_row_sums(gb_dot, adj_tan, fo, n);
+            if l > 0 {
+                let input = &outs[l - 1];
+                // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
+                let mut prev = vec![0.0; fi * 2 * n];
+                let w = view_t(layer.weights(theta), fo, fi);
+                gemm(&mut prev, 1.0, &w, &view(&adj, fo, 2 * n), 0.0);
+                let w_dot = view_t(layer.weights(v), fo, fi);
+                gemm(&mut prev[..fi * n], 1.0, &w_dot, &view(adj_val, fo, n), 1.0);
+                // Through tanh: G_Z = G_A (1 − A²), Ġ_Z = Ġ_A (1 − A²) − 2 G_A A Ȧ.
+                let (a_val, a_tan) = input.split_at(fi * n);
+                let (p_tan, p_val) = prev.split_at_mut(fi * n);
+                for i in 0..fi * n {
+                    let (a, a_dot) = (a_val[i], a_tan[i]);
+                    let s = 1.0 - a * a;
+                    p_tan[i] = p_tan[i] * s - 2.0 * p_val[i] * a * a_dot;
+                    p_val[i] *= s;
+                }
+                adj = prev;
+            }
+        }
+    }
+}
+
+/// Adds `bias` to every column of the column-major `(bias.len(), n)` matrix `z`.
+fn add_bias(z: &mut [f64], bias: &[f64]) {
+    for col in z.chunks_exact_mut(bias.len()) {
+        col.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    }
+}
+
+/// `out[i] += Σ_j m[i, j]` for the column-major `(rows, n)` matrix `m`.
+fn add_row_sums(out: &mut [f64], m: &[f64], rows: usize, n: usize) {
+    for col in m[..rows * n].chunks_exact(rows) {
+        out.iter_mut().zip(col).for_each(|(o, v)| *o += v);
+    }
+}

@@ -1,0 +1,100 @@
+//! The thread pool and the one way batched math is split over it.
+//!
+//! A batch of `n` samples is cut into fixed chunks of [`CHUNK`] samples, and consecutive chunks
+//! are grouped into at most [`MAX_GROUPS`] groups. The cut depends on `n` alone, and group results
+//! are added in group order, so every call returns the same bits whatever the thread count.
+
+use rayon::prelude::*;
+use std::ops::Range;
+use std::sync::{Arc, RwLock};
+
+/// Samples per chunk: a chunk's activations for the paper's nets stay within a core's L2 cache.
+pub const CHUNK: usize = 128;
+/// Upper bound on the number of partial sums a batched call keeps (one per group).
+pub const MAX_GROUPS: usize = 16;
+
+static POOL: RwLock<Option<Arc<rayon::ThreadPool>>> = RwLock::new(None);
+
+fn default_threads() -> usize {
+    std::env::var("HAPG_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+fn build_pool(threads: usize) -> Arc<rayon::ThreadPool> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("hapg-{i}"))
+        .build();
+    // Building a pool only fails if the OS refuses threads; then run on the caller's thread.
+    Arc::new(pool.unwrap_or_else(|_| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .use_current_thread()
+            .build()
+            .expect("1-thread pool")
+    }))
+}
+
+fn pool() -> Arc<rayon::ThreadPool> {
+    if let Some(pool) = POOL.read().unwrap_or_else(|e| e.into_inner()).as_ref() {
+        return pool.clone();
+    }
+    let mut slot = POOL.write().unwrap_or_else(|e| e.into_inner());
+    slot.get_or_insert_with(|| build_pool(default_threads()))
+        .clone()
+}
+
+/// Sets the number of threads batched calls use (at least 1). The default is the
+/// `HAPG_NUM_THREADS` environment variable, else the number of cores.
+pub fn set_num_threads(threads: usize) {
+    let pool = build_pool(threads.max(1));
+    *POOL.write().unwrap_or_else(|e| e.into_inner()) = Some(pool);
+}
+
+/// The number of threads batched calls use.
+pub fn num_threads() -> usize {
+    pool().current_num_threads()
+}
+
+/// The chunks of `0..n`.
+pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
+    (0..n.div_ceil(CHUNK)).map(move |c| c * CHUNK..((c + 1) * CHUNK).min(n))
+}
+
+/// Runs `f` on every chunk of `0..n` and returns the results in chunk order.
+pub fn map_chunks<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
+    let ranges: Vec<Range<usize>> = chunks(n).collect();
+    if ranges.len() <= 1 {
+        return ranges.into_iter().map(f).collect();
+    }
+    pool().install(|| ranges.into_par_iter().map(&f).collect())
+}
+
+/// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`
+/// zeros. The sum is taken per group of consecutive chunks, then over groups in order.
+pub fn sum_over_chunks(
+    n: usize,
+    len: usize,
+    f: impl Fn(Range<usize>, &mut [f64]) + Sync,
+) -> Vec<f64> {
+    let ranges: Vec<Range<usize>> = chunks(n).collect();
+    let per_group = ranges.len().div_ceil(MAX_GROUPS).max(1);
+    let run_group = |group: &[Range<usize>]| {
+        let mut acc = vec![0.0; len];
+        group.iter().for_each(|r| f(r.clone(), &mut acc));
+        acc
+    };
+    if ranges.len() <= 1 {
+        return run_group(&ranges);
+    }
+    let partials: Vec<Vec<f64>> =
+        pool().install(|| ranges.par_chunks(per_group).map(run_group).collect());
+    let mut total = vec![0.0; len];
+    for partial in &partials {
+        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
+    }
+    total
+}

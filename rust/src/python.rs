@@ -1,0 +1,483 @@
+//! The `hapg._core` extension module: thin PyO3 bindings over [`crate::batch`].
+//!
+//! Each binding borrows its numpy arrays without copying where they are C-contiguous, checks
+//! dtypes here and everything else in the core, runs the math with the GIL released, and
+//! returns new numpy arrays. Every [`Error`] becomes a `ValueError` that names the argument.
+
+use crate::batch::{
+    check_continuous_actions, check_discrete_actions, CategoricalPolicy, GaussianPolicy,
+};
+use crate::error::Error;
+use crate::policy::Head;
+use numpy::ndarray::Array2;
+use numpy::{
+    Element, IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use std::borrow::Cow;
+
+impl From<Error> for PyErr {
+    fn from(err: Error) -> PyErr {
+        PyValueError::new_err(err.to_string())
+    }
+}
+
+/// A numpy array argument read as a flat C-order slice, with its shape.
+struct ArrayArg<'a, T: Clone> {
+    data: Cow<'a, [T]>,
+    shape: Vec<usize>,
+}
+
+/// Reads `obj` as an array of `T`, naming `arg` and `dtype_name` if it is not one.
+fn array_arg<'py, T: Element + Copy>(
+    arg: &str,
+    dtype_name: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<(Bound<'py, PyArrayDyn<T>>, Vec<usize>)> {
+    let array = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
+        let got = match obj.getattr("dtype") {
+            Ok(dtype) => format!("an array of dtype {dtype}"),
+            Err(_) => format!(
+                "a {}",
+                obj.get_type()
+                    .name()
+                    .map(|n| n.to_string())
+                    .unwrap_or_default()
+            ),
+        };
+        PyValueError::new_err(format!(
+            "{arg}: expected a numpy array of dtype {dtype_name}, got {got}"
+        ))
+    })?;
+    let shape = array.shape().to_vec();
+    Ok((array.clone(), shape))
+}
+
+/// Borrows the data of `array` in C order, copying only if it is not C-contiguous.
+fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArrayDyn<'_, T>) -> Cow<'a, [T]> {
+    match array.as_slice() {
+        Ok(slice) if array.is_c_contiguous() => Cow::Borrowed(slice),
+        _ => Cow::Owned(array.as_array().iter().copied().collect()),
+    }
+}
+
+macro_rules! with_f64 {
+    ($arg:literal, $obj:expr, |$a:ident| $body:expr) => {{
+        let (array, shape) = array_arg::<f64>($arg, "float64", $obj)?;
+        let ro = array.readonly();
+        let $a = ArrayArg {
+            data: c_order(&ro),
+            shape,
+        };
+        $body
+    }};
+}
+
+/// Observations as `(N, obs_dim)`; a single observation `(obs_dim,)` counts as N = 1.
+/// Returns the shape to use and whether the input was a single observation.
+fn obs_shape(shape: &[usize]) -> (Vec<usize>, bool) {
+    match shape {
+        [d] => (vec![1, *d], true),
+        _ => (shape.to_vec(), false),
+    }
+}
+
+/// Gaussian MLP policy core: tanh hidden layers, linear mean, state-independent log-std.
+/// θ is held here; the Python class `hapg.GaussianMLPPolicy` sets its initial value.
+#[pyclass(module = "hapg._core")]
+pub struct GaussianMLP {
+    policy: GaussianPolicy,
+    theta: Vec<f64>,
+    act_dim: usize,
+}
+
+/// Categorical MLP policy core: tanh hidden layers, linear logits.
+#[pyclass(module = "hapg._core")]
+pub struct CategoricalMLP {
+    policy: CategoricalPolicy,
+    theta: Vec<f64>,
+    n_actions: usize,
+}
+
+/// The methods that both policy classes share, written once, followed by the class's own
+/// `$extra` methods (PyO3 allows one `#[pymethods]` block per class).
+macro_rules! policy_methods {
+    ($ty:ident, { $($extra:tt)* }) => {
+        #[pymethods]
+        impl $ty {
+            $($extra)*
+
+            /// d, the number of parameters.
+            #[getter]
+            fn num_params(&self) -> usize {
+                self.policy.num_params()
+            }
+
+            /// Observation width.
+            #[getter]
+            fn obs_dim(&self) -> usize {
+                self.policy.obs_dim()
+            }
+
+            /// A float64 copy of θ.
+            fn get_params<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+                PyArray1::from_slice(py, &self.theta)
+            }
+
+            /// Replaces θ; it must be finite and of length d.
+            fn set_params(&mut self, theta: &Bound<'_, PyAny>) -> PyResult<()> {
+                with_f64!("theta", theta, |t| {
+                    if t.shape.len() != 1 {
+                        return Err(Error::Shape {
+                            arg: "theta",
+                            expected: format!("({},)", self.policy.num_params()),
+                            got: crate::error::shape_str(&t.shape),
+                        }
+                        .into());
+                    }
+                    self.policy.check_theta("theta", &t.data)?;
+                    self.theta = t.data.into_owned();
+                    Ok(())
+                })
+            }
+
+            /// log π(a_i | s_i) for every row, shape (N,).
+            fn log_prob<'py>(
+                &self,
+                py: Python<'py>,
+                obs: &Bound<'py, PyAny>,
+                actions: &Bound<'py, PyAny>,
+            ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+                with_f64!("obs", obs, |o| {
+                    let acts = self.read_actions(actions, &o.shape)?;
+                    let lp = py.detach(|| self.policy.log_prob(&self.theta, &o.data, &o.shape, &acts))?;
+                    Ok(lp.into_pyarray(py))
+                })
+            }
+
+            /// Σ_i w_i ∇ℓ_i, shape (d,).
+            fn grad<'py>(
+                &self,
+                py: Python<'py>,
+                obs: &Bound<'py, PyAny>,
+                actions: &Bound<'py, PyAny>,
+                weights: &Bound<'py, PyAny>,
+            ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+                with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| {
+                    let acts = self.read_actions(actions, &o.shape)?;
+                    let g = py.detach(|| {
+                        self.policy.grad(&self.theta, &o.data, &o.shape, &acts, &w.data, &w.shape)
+                    })?;
+                    Ok(g.into_pyarray(py))
+                }))
+            }
+
+            /// Σ_i w_i ∇²ℓ_i v, shape (d,).
+            fn hvp<'py>(
+                &self,
+                py: Python<'py>,
+                obs: &Bound<'py, PyAny>,
+                actions: &Bound<'py, PyAny>,
+                weights: &Bound<'py, PyAny>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+                with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("v", v, |vv| {
+                    let acts = self.read_actions(actions, &o.shape)?;
+                    self.check_vector_shape("v", &vv.shape)?;
+                    let hv = py.detach(|| {
+                        self.policy.hvp(&self.theta, &o.data, &o.shape, &acts, &w.data, &w.shape, &vv.data)
+                    })?;
+                    Ok(hv.into_pyarray(py))
+                })))
+            }
+
+            /// (g, delta): g = Σ_i w_i ∇ℓ_i and delta = Σ_τ Δ(θ; τ, v) of eq. (15), from one
+            /// dual forward and one dual reverse pass.
+            #[allow(clippy::type_complexity)]
+            fn hapg_terms<'py>(
+                &self,
+                py: Python<'py>,
+                obs: &Bound<'py, PyAny>,
+                actions: &Bound<'py, PyAny>,
+                weights: &Bound<'py, PyAny>,
+                lengths: &Bound<'py, PyAny>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+                let (lengths, lengths_shape) = array_arg::<i64>("lengths", "int64", lengths)?;
+                if lengths_shape.len() != 1 {
+                    return Err(PyValueError::new_err(format!(
+                        "lengths: expected shape (n_traj,), got {}",
+                        crate::error::shape_str(&lengths_shape)
+                    )));
+                }
+                let lengths = lengths.readonly();
+                let lengths = c_order(&lengths);
+                with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("v", v, |vv| {
+                    let acts = self.read_actions(actions, &o.shape)?;
+                    self.check_vector_shape("v", &vv.shape)?;
+                    let (g, delta) = py.detach(|| {
+                        self.policy.hapg_terms(
+                            &self.theta, &o.data, &o.shape, &acts, &w.data, &w.shape, &lengths, &vv.data,
+                        )
+                    })?;
+                    Ok((g.into_pyarray(py), delta.into_pyarray(py)))
+                })))
+            }
+
+            /// Multiply-adds per sample of one forward pass (for FLOP counts).
+            #[getter]
+            fn macs_per_sample(&self) -> usize {
+                self.policy.macs_per_sample()
+            }
+        }
+
+        impl $ty {
+            fn check_vector_shape(&self, arg: &'static str, shape: &[usize]) -> PyResult<()> {
+                if shape.len() != 1 {
+                    return Err(Error::Shape {
+                        arg,
+                        expected: format!("({},)", self.policy.num_params()),
+                        got: crate::error::shape_str(shape),
+                    }
+                    .into());
+                }
+                Ok(())
+            }
+
+            /// The MLP output for `obs`, and whether `obs` was a single observation.
+            fn output_for(&self, py: Python<'_>, obs: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, usize, bool)> {
+                with_f64!("obs", obs, |o| {
+                    let (shape, single) = obs_shape(&o.shape);
+                    let out = py.detach(|| self.policy.output(&self.theta, &o.data, &shape))?;
+                    Ok((out, shape[0], single))
+                })
+            }
+        }
+    };
+}
+
+policy_methods!(GaussianMLP, {
+    /// Layers `[obs_dim, *hidden_sizes, act_dim]`; θ starts at zero.
+    #[new]
+    fn new(obs_dim: usize, act_dim: usize, hidden_sizes: Vec<usize>) -> PyResult<Self> {
+        let policy = GaussianPolicy::gaussian(obs_dim, &hidden_sizes, act_dim)?;
+        let theta = vec![0.0; policy.num_params()];
+        Ok(GaussianMLP {
+            policy,
+            theta,
+            act_dim,
+        })
+    }
+
+    /// Action width.
+    #[getter]
+    fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// The mean action μ(s): `(act_dim,)` for one observation, `(N, act_dim)` for a batch.
+    fn mode<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        let (mean, n, single) = self.output_for(py, obs)?;
+        self.actions_out(py, mean, n, single)
+    }
+
+    /// μ(s) + exp(λ) ⊙ noise, with `noise` standard normal of the action batch's shape.
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
+        noise: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (mut mean, n, single) = self.output_for(py, obs)?;
+        with_f64!("noise", noise, |z| {
+            let expected: Vec<usize> = if single {
+                vec![self.act_dim]
+            } else {
+                vec![n, self.act_dim]
+            };
+            if z.shape != expected {
+                return Err(Error::Shape {
+                    arg: "noise",
+                    expected: crate::error::shape_str(&expected),
+                    got: crate::error::shape_str(&z.shape),
+                }
+                .into());
+            }
+            crate::error::check_finite("noise", &z.data)?;
+            let log_std = &self.theta[self.theta.len() - self.act_dim..];
+            for (j, m) in mean.iter_mut().enumerate() {
+                *m += log_std[j % self.act_dim].exp() * z.data[j];
+            }
+            self.actions_out(py, mean, n, single)
+        })
+    }
+});
+
+impl GaussianMLP {
+    fn read_actions(&self, actions: &Bound<'_, PyAny>, obs_shape: &[usize]) -> PyResult<Vec<f64>> {
+        let n = obs_shape.first().copied().unwrap_or(0);
+        with_f64!("actions", actions, |a| {
+            check_continuous_actions(&a.data, &a.shape, n, self.policy.head().action_width())?;
+            Ok(a.data.into_owned())
+        })
+    }
+
+    fn actions_out<'py>(
+        &self,
+        py: Python<'py>,
+        values: Vec<f64>,
+        n: usize,
+        single: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        if single {
+            return Ok(values.into_pyarray(py).into_any());
+        }
+        let array = Array2::from_shape_vec((n, self.act_dim), values)
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok(PyArray2::from_owned_array(py, array).into_any())
+    }
+}
+
+policy_methods!(CategoricalMLP, {
+    /// Layers `[obs_dim, *hidden_sizes, n_actions]`; θ starts at zero.
+    #[new]
+    fn new(obs_dim: usize, n_actions: usize, hidden_sizes: Vec<usize>) -> PyResult<Self> {
+        let policy = CategoricalPolicy::categorical(obs_dim, &hidden_sizes, n_actions)?;
+        let theta = vec![0.0; policy.num_params()];
+        Ok(CategoricalMLP {
+            policy,
+            theta,
+            n_actions,
+        })
+    }
+
+    /// Number of actions.
+    #[getter]
+    fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+
+    /// Action probabilities, shape (N, n_actions).
+    fn probs<'py>(
+        &self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        with_f64!("obs", obs, |o| {
+            let p = py.detach(|| self.policy.probs(&self.theta, &o.data, &o.shape))?;
+            let array = Array2::from_shape_vec((o.shape[0], self.n_actions), p)
+                .map_err(|e| PyValueError::new_err(e.to_string()))?;
+            Ok(PyArray2::from_owned_array(py, array))
+        })
+    }
+
+    /// The most likely action: an int for one observation, int64 (N,) for a batch.
+    fn mode<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        let (logits, n, single) = self.output_for(py, obs)?;
+        let m = self.n_actions;
+        let best: Vec<i64> = logits
+            .chunks_exact(m)
+            .map(|row| {
+                let mut arg = 0;
+                for (i, &x) in row.iter().enumerate() {
+                    if x > row[arg] {
+                        arg = i;
+                    }
+                }
+                arg as i64
+            })
+            .collect();
+        debug_assert_eq!(best.len(), n);
+        Ok(if single {
+            best[0].into_pyobject(py)?.into_any()
+        } else {
+            best.into_pyarray(py).into_any()
+        })
+    }
+
+    /// The action whose cumulative probability first exceeds `uniforms` (one draw in [0, 1)
+    /// per observation): an int for one observation, int64 (N,) for a batch.
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
+        uniforms: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (logits, n, single) = self.output_for(py, obs)?;
+        let m = self.n_actions;
+        with_f64!("uniforms", uniforms, |u| {
+            let expected: Vec<usize> = if single { vec![] } else { vec![n] };
+            if u.shape != expected || u.data.iter().any(|x| !(0.0..1.0).contains(x)) {
+                return Err(PyValueError::new_err(format!(
+                    "uniforms: expected shape {} with entries in [0, 1), got shape {}",
+                    crate::error::shape_str(&expected),
+                    crate::error::shape_str(&u.shape)
+                )));
+            }
+            let mut p = vec![0.0; m];
+            let picks: Vec<i64> = logits
+                .chunks_exact(m)
+                .zip(u.data.iter())
+                .map(|(row, &draw)| {
+                    crate::policy::softmax(row, &mut p);
+                    let mut cumulative = 0.0;
+                    // The last action takes whatever rounding leaves above the final sum.
+                    p.iter()
+                        .position(|&pi| {
+                            cumulative += pi;
+                            draw < cumulative
+                        })
+                        .unwrap_or(m - 1) as i64
+                })
+                .collect();
+            Ok(if single {
+                picks[0].into_pyobject(py)?.into_any()
+            } else {
+                picks.into_pyarray(py).into_any()
+            })
+        })
+    }
+});
+
+impl CategoricalMLP {
+    fn read_actions(
+        &self,
+        actions: &Bound<'_, PyAny>,
+        obs_shape: &[usize],
+    ) -> PyResult<Vec<usize>> {
+        let n = obs_shape.first().copied().unwrap_or(0);
+        let (array, shape) = array_arg::<i64>("actions", "int64", actions)?;
+        let ro = array.readonly();
+        Ok(check_discrete_actions(
+            &c_order(&ro),
+            &shape,
+            n,
+            self.policy.head().out_dim(),
+        )?)
+    }
+}
+
+/// Sets the number of threads that batched calls use (results do not depend on it).
+#[pyfunction]
+fn set_num_threads(threads: usize) {
+    crate::parallel::set_num_threads(threads);
+}
+
+/// The number of threads that batched calls use.
+#[pyfunction]
+fn num_threads() -> usize {
+    crate::parallel::num_threads()
+}
+
+/// The Rust core of hapg.
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("CHUNK", crate::parallel::CHUNK)?;
+    m.add_class::<GaussianMLP>()?;
+    m.add_class::<CategoricalMLP>()?;
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    Ok(())
+}
