@@ -18,6 +18,18 @@ use crate::parallel::{map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
 use std::ops::Range;
 
+/// A parameter vector in θ's layout, checked once to be finite, so that calls with a stored θ
+/// (such as sampling one action) do not scan it again. Build it with [`Policy::params`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params(Vec<f64>);
+
+impl Params {
+    /// The values.
+    pub fn as_slice(&self) -> &[f64] {
+        &self.0
+    }
+}
+
 /// An MLP followed by an action distribution. θ holds the MLP's parameters, then the head's.
 #[derive(Debug, Clone)]
 pub struct Policy<H: Head> {
@@ -44,8 +56,9 @@ impl CategoricalPolicy {
     }
 
     /// Softmax probabilities `(N, n_actions)`, row-major, for `obs` `(N, obs_dim)`.
-    pub fn probs(&self, theta: &[f64], obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
-        self.check_theta("theta", theta)?;
+    pub fn probs(&self, theta: &Params, obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
         let m = self.head.out_dim();
         let mut probs = vec![0.0; n * m];
@@ -105,8 +118,19 @@ impl<H: Head> Policy<H> {
         self.mlp.macs_per_sample()
     }
 
-    /// Checks that `theta` (or any vector in θ's layout, named `arg`) has length d and is finite.
-    pub fn check_theta(&self, arg: &'static str, theta: &[f64]) -> Result<()> {
+    /// Checks `values` (named `arg` in errors) as a parameter vector: length d, finite.
+    pub fn params(&self, arg: &'static str, values: Vec<f64>) -> Result<Params> {
+        self.check_theta(arg, &values)?;
+        Ok(Params(values))
+    }
+
+    /// Checks that a vector in θ's layout (named `arg`) has length d and is finite.
+    fn check_theta(&self, arg: &'static str, theta: &[f64]) -> Result<()> {
+        self.check_len(arg, theta)?;
+        check_finite(arg, theta)
+    }
+
+    fn check_len(&self, arg: &'static str, theta: &[f64]) -> Result<()> {
         if theta.len() != self.num_params() {
             return Err(Error::Shape {
                 arg,
@@ -114,7 +138,7 @@ impl<H: Head> Policy<H> {
                 got: format!("({},)", theta.len()),
             });
         }
-        check_finite(arg, theta)
+        Ok(())
     }
 
     /// Checks `obs` of shape `obs_shape` against `(N, obs_dim)` and returns N.
@@ -157,8 +181,9 @@ impl<H: Head> Policy<H> {
     }
 
     /// Raw MLP output `(N, out_dim)` row-major (the Gaussian mean, or the logits).
-    pub fn output(&self, theta: &[f64], obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
-        self.check_theta("theta", theta)?;
+    pub fn output(&self, theta: &Params, obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
         let parts = map_chunks(n, |r| {
             let mut outs = self.mlp.forward(theta, self.rows(obs, &r), r.len());
@@ -170,12 +195,13 @@ impl<H: Head> Policy<H> {
     /// `ℓ_i = log π_θ(a_i | s_i)` for every row.
     pub fn log_prob(
         &self,
-        theta: &[f64],
+        theta: &Params,
         obs: &[f64],
         obs_shape: &[usize],
         actions: &[H::Action],
     ) -> Result<Vec<f64>> {
-        self.check_theta("theta", theta)?;
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
         let (theta_mlp, extra) = self.split(theta);
         let parts = map_chunks(n, |r| {
@@ -195,14 +221,15 @@ impl<H: Head> Policy<H> {
     /// `g = Σ_i w_i ∇ℓ_i`, shape (d,): eq. (6) of the paper, before the 1/|M|.
     pub fn grad(
         &self,
-        theta: &[f64],
+        theta: &Params,
         obs: &[f64],
         obs_shape: &[usize],
         actions: &[H::Action],
         weights: &[f64],
         weights_shape: &[usize],
     ) -> Result<Vec<f64>> {
-        self.check_theta("theta", theta)?;
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let (theta_mlp, extra) = self.split(theta);
@@ -229,7 +256,7 @@ impl<H: Head> Policy<H> {
     #[allow(clippy::too_many_arguments)]
     pub fn hvp(
         &self,
-        theta: &[f64],
+        theta: &Params,
         obs: &[f64],
         obs_shape: &[usize],
         actions: &[H::Action],
@@ -237,7 +264,8 @@ impl<H: Head> Policy<H> {
         weights_shape: &[usize],
         v: &[f64],
     ) -> Result<Vec<f64>> {
-        self.check_theta("theta", theta)?;
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         self.check_theta("v", v)?;
         let n = self.check_obs(obs, obs_shape)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
@@ -269,7 +297,7 @@ impl<H: Head> Policy<H> {
     #[allow(clippy::too_many_arguments)]
     pub fn hapg_terms(
         &self,
-        theta: &[f64],
+        theta: &Params,
         obs: &[f64],
         obs_shape: &[usize],
         actions: &[H::Action],
@@ -278,7 +306,8 @@ impl<H: Head> Policy<H> {
         lengths: &[i64],
         v: &[f64],
     ) -> Result<(Vec<f64>, Vec<f64>)> {
-        self.check_theta("theta", theta)?;
+        self.check_len("theta", theta.as_slice())?;
+        let theta = theta.as_slice();
         self.check_theta("v", v)?;
         let n = self.check_obs(obs, obs_shape)?;
         Self::check_vector("weights", weights, weights_shape, n)?;

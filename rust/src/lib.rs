@@ -7,6 +7,7 @@
 //! - [`parallel`]: the thread pool and the fixed chunking that keeps results bitwise stable.
 #![deny(missing_docs)]
 
+pub mod activation;
 pub mod batch;
 pub mod error;
 pub mod mlp;

@@ -11,6 +11,7 @@
 //! - a dual adjoint buffer is `(width, 2n)` the other way round, tangents first, so that the
 //!   tangent of `∂/∂W_lᵀ` is the single product `[Ġ | G] · [A | Ȧ]ᵀ = Ġ Aᵀ + G Ȧᵀ`.
 
+use crate::activation::tanh_in_place;
 use crate::error::{Error, Result};
 
 /// A read-only column-major matrix in a slice, with any strides (a transposed view has row
@@ -61,6 +62,11 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     if a.rows == 0 || b.cols == 0 {
         return;
     }
+    if b.cols == 1 && a.row_stride == 1 && beta == 0.0 {
+        // One sample (the sampling loop): matrixmultiply would first pack all of A.
+        gemv(&mut c[..a.rows], alpha, a, b);
+        return;
+    }
     // SAFETY: the asserts above and in `view`/`view_t` keep every index of the three matrices,
     // (rows − 1)·row_stride + (cols − 1)·col_stride, inside its slice; `c` does not alias `a`
     // or `b` because it is borrowed mutably.
@@ -82,6 +88,31 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
             a.rows as isize,
         );
     }
+}
+
+/// `y = alpha · A · x` for a column-major `A` and a column `x`, as a sum of A's columns.
+fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+    #[inline(always)]
+    fn columns(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+        y.fill(0.0);
+        for j in 0..a.cols {
+            let xj = alpha * x.data[j * x.row_stride];
+            let col = &a.data[j * a.col_stride..j * a.col_stride + a.rows];
+            y.iter_mut().zip(col).for_each(|(yi, aij)| *yi += xj * aij);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn columns_avx2(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+        columns(y, alpha, a, x);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { columns_avx2(y, alpha, a, x) };
+        return;
+    }
+    columns(y, alpha, a, x);
 }
 
 /// Where one layer's parameters sit in θ.
@@ -166,7 +197,7 @@ impl Mlp {
             gemm(&mut z, 1.0, &wt, &view(input, layer.fan_in, n), 0.0);
             add_bias(&mut z, layer.bias(theta));
             if l + 1 < self.layers.len() {
-                z.iter_mut().for_each(|v| *v = v.tanh());
+                tanh_in_place(&mut z);
             }
             outs.push(z);
         }
@@ -242,9 +273,9 @@ impl Mlp {
             add_bias(z_tan, layer.bias(v));
             if l + 1 < self.layers.len() {
                 // Y = tanh Z, Ẏ = (1 − Y²) Ż
-                for (y, y_dot) in z_val.iter_mut().zip(z_tan.iter_mut()) {
-                    *y = y.tanh();
-                    *y_dot *= 1.0 - *y * *y;
+                tanh_in_place(z_val);
+                for (y, y_dot) in z_val.iter().zip(z_tan.iter_mut()) {
+                    *y_dot *= 1.0 - y * y;
                 }
             }
             outs.push(z);

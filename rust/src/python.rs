@@ -5,7 +5,7 @@
 //! returns new numpy arrays. Every [`Error`] becomes a `ValueError` that names the argument.
 
 use crate::batch::{
-    check_continuous_actions, check_discrete_actions, CategoricalPolicy, GaussianPolicy,
+    check_continuous_actions, check_discrete_actions, CategoricalPolicy, GaussianPolicy, Params,
 };
 use crate::error::Error;
 use crate::policy::Head;
@@ -88,7 +88,7 @@ fn obs_shape(shape: &[usize]) -> (Vec<usize>, bool) {
 #[pyclass(module = "hapg._core")]
 pub struct GaussianMLP {
     policy: GaussianPolicy,
-    theta: Vec<f64>,
+    theta: Params,
     act_dim: usize,
 }
 
@@ -96,7 +96,7 @@ pub struct GaussianMLP {
 #[pyclass(module = "hapg._core")]
 pub struct CategoricalMLP {
     policy: CategoricalPolicy,
-    theta: Vec<f64>,
+    theta: Params,
     n_actions: usize,
 }
 
@@ -122,7 +122,7 @@ macro_rules! policy_methods {
 
             /// A float64 copy of θ.
             fn get_params<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-                PyArray1::from_slice(py, &self.theta)
+                PyArray1::from_slice(py, self.theta.as_slice())
             }
 
             /// Replaces θ; it must be finite and of length d.
@@ -136,8 +136,7 @@ macro_rules! policy_methods {
                         }
                         .into());
                     }
-                    self.policy.check_theta("theta", &t.data)?;
-                    self.theta = t.data.into_owned();
+                    self.theta = self.policy.params("theta", t.data.into_owned())?;
                     Ok(())
                 })
             }
@@ -262,7 +261,7 @@ policy_methods!(GaussianMLP, {
     #[new]
     fn new(obs_dim: usize, act_dim: usize, hidden_sizes: Vec<usize>) -> PyResult<Self> {
         let policy = GaussianPolicy::gaussian(obs_dim, &hidden_sizes, act_dim)?;
-        let theta = vec![0.0; policy.num_params()];
+        let theta = policy.params("theta", vec![0.0; policy.num_params()])?;
         Ok(GaussianMLP {
             policy,
             theta,
@@ -305,7 +304,8 @@ policy_methods!(GaussianMLP, {
                 .into());
             }
             crate::error::check_finite("noise", &z.data)?;
-            let log_std = &self.theta[self.theta.len() - self.act_dim..];
+            let theta = self.theta.as_slice();
+            let log_std = &theta[theta.len() - self.act_dim..];
             for (j, m) in mean.iter_mut().enumerate() {
                 *m += log_std[j % self.act_dim].exp() * z.data[j];
             }
@@ -344,7 +344,7 @@ policy_methods!(CategoricalMLP, {
     #[new]
     fn new(obs_dim: usize, n_actions: usize, hidden_sizes: Vec<usize>) -> PyResult<Self> {
         let policy = CategoricalPolicy::categorical(obs_dim, &hidden_sizes, n_actions)?;
-        let theta = vec![0.0; policy.num_params()];
+        let theta = policy.params("theta", vec![0.0; policy.num_params()])?;
         Ok(CategoricalMLP {
             policy,
             theta,

@@ -135,13 +135,24 @@ fn categorical_case(
 fn check_derivatives<H: Head>(policy: &Policy<H>, c: &Case<H::Action>) {
     let d = policy.num_params();
     let shape = [c.n, policy.obs_dim()];
+    let params = |theta: &[f64]| policy.params("theta", theta.to_vec()).unwrap();
+    let theta = params(&c.theta);
     let surrogate = |theta: &[f64]| {
-        let lp = policy.log_prob(theta, &c.obs, &shape, &c.actions).unwrap();
+        let lp = policy
+            .log_prob(&params(theta), &c.obs, &shape, &c.actions)
+            .unwrap();
         vec![lp.iter().zip(&c.weights).map(|(l, w)| l * w).sum::<f64>()]
     };
     let grad = |theta: &[f64]| {
         policy
-            .grad(theta, &c.obs, &shape, &c.actions, &c.weights, &[c.n])
+            .grad(
+                &params(theta),
+                &c.obs,
+                &shape,
+                &c.actions,
+                &c.weights,
+                &[c.n],
+            )
             .unwrap()
     };
 
@@ -152,15 +163,7 @@ fn check_derivatives<H: Head>(policy: &Policy<H>, c: &Case<H::Action>) {
     assert_close("grad", &g, &fd);
 
     let hv = policy
-        .hvp(
-            &c.theta,
-            &c.obs,
-            &shape,
-            &c.actions,
-            &c.weights,
-            &[c.n],
-            &c.v,
-        )
+        .hvp(&theta, &c.obs, &shape, &c.actions, &c.weights, &[c.n], &c.v)
         .unwrap();
     assert_close("hvp", &hv, &directional(&grad, &c.theta, &c.v));
 
@@ -168,7 +171,7 @@ fn check_derivatives<H: Head>(policy: &Policy<H>, c: &Case<H::Action>) {
     // δ = Σ_τ c_τ g_τ + H v with c_τ = Σ_{h∈τ} ∇ℓ_h · v.
     let (g2, delta) = policy
         .hapg_terms(
-            &c.theta,
+            &theta,
             &c.obs,
             &shape,
             &c.actions,
@@ -188,11 +191,11 @@ fn check_derivatives<H: Head>(policy: &Policy<H>, c: &Case<H::Action>) {
         let acts = &c.actions[s * width..e * width];
         let tshape = [e - s, shape[1]];
         let score = policy
-            .grad(&c.theta, obs, &tshape, acts, &vec![1.0; e - s], &[e - s])
+            .grad(&theta, obs, &tshape, acts, &vec![1.0; e - s], &[e - s])
             .unwrap();
         let c_tau: f64 = score.iter().zip(&c.v).map(|(a, b)| a * b).sum();
         let g_tau = policy
-            .grad(&c.theta, obs, &tshape, acts, &c.weights[s..e], &[e - s])
+            .grad(&theta, obs, &tshape, acts, &c.weights[s..e], &[e - s])
             .unwrap();
         expected
             .iter_mut()
@@ -230,10 +233,11 @@ fn multi_chunk_batches_are_exact_and_thread_count_independent() {
     let (policy, case) = gaussian_case(&mut rng, &[7], n, 150);
     check_derivatives(&policy, &case);
     let shape = [case.n, policy.obs_dim()];
+    let theta = policy.params("theta", case.theta.clone()).unwrap();
     let run = || {
         policy
             .hapg_terms(
-                &case.theta,
+                &theta,
                 &case.obs,
                 &shape,
                 &case.actions,
@@ -254,15 +258,18 @@ fn multi_chunk_batches_are_exact_and_thread_count_independent() {
 #[test]
 fn bad_input_is_an_error_not_a_panic() {
     let policy = Policy::gaussian(3, &[4], 2).unwrap();
-    let theta = vec![0.1; policy.num_params()];
-    let obs = vec![0.0; 6];
-    let err = policy
-        .log_prob(&theta[1..], &obs, &[2, 3], &[0.0; 4])
-        .unwrap_err();
+    let d = policy.num_params();
+    let err = policy.params("theta", vec![0.1; d - 1]).unwrap_err();
     assert!(
         err.to_string().starts_with("theta: expected shape"),
         "{err}"
     );
+    let mut nan = vec![0.1; d];
+    nan[3] = f64::NAN;
+    let err = policy.params("theta", nan).unwrap_err();
+    assert!(err.to_string().contains("index 3"), "{err}");
+    let theta = policy.params("theta", vec![0.1; d]).unwrap();
+    let obs = vec![0.0; 6];
     let err = policy
         .log_prob(&theta, &obs, &[3, 2], &[0.0; 4])
         .unwrap_err();
@@ -276,6 +283,7 @@ fn bad_input_is_an_error_not_a_panic() {
         .log_prob(&theta, &bad, &[2, 3], &[0.0; 4])
         .unwrap_err();
     assert!(err.to_string().contains("index 4"), "{err}");
+    let v = vec![0.0; d];
     let err = policy
         .hapg_terms(
             &theta,
@@ -285,9 +293,13 @@ fn bad_input_is_an_error_not_a_panic() {
             &[1.0, 1.0],
             &[2],
             &[3],
-            &theta,
+            &v,
         )
         .unwrap_err();
     assert!(err.to_string().starts_with("lengths:"), "{err}");
+    let err = policy
+        .hvp(&theta, &obs, &[2, 3], &[0.0; 4], &[1.0, 1.0], &[2], &v[1..])
+        .unwrap_err();
+    assert!(err.to_string().starts_with("v: expected shape"), "{err}");
     assert!(Policy::gaussian(3, &[0], 2).is_err());
 }

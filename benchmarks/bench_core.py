@@ -1,0 +1,797 @@
+"""Benchmark the hapg Rust core against PyTorch and JAX on the paper's policy networks.
+
+What it measures, for the Gaussian MLP policies of Shen et al. (ICML 2019) -- Swimmer
+(8 -> 32 -> 32 -> 2), Walker2d (17 -> 64 -> 64 -> 6) and Humanoid (348 -> 100 -> 50 -> 25 -> 17)
+-- at batch sizes N = 1, 500, 5000 and 50000 (trajectories of 500 steps):
+
+* hapg ``log_prob``, ``grad`` and ``hapg_terms`` (the policy gradient g and the HAPG
+  correction delta from one dual-number pass), with all of hapg's threads;
+* the same (g, delta) in PyTorch (CPU, float64, two threads) written two ways -- with
+  ``torch.func`` (jvp over grad) and with double backward (``create_graph=True``) -- and the
+  faster of the two reported as "torch"; torch's plain gradient is timed for reference;
+* the same (g, delta) in JAX (CPU, float64, jit-compiled, compile time excluded);
+* single-observation ``sample`` and ``mode`` next to a PyTorch forward pass of the same net;
+* a numpy float64 GEMM rate, as the machine's ceiling.
+
+Before timing, every cell checks that hapg's g and delta agree with every peer's to a relative
+error (norm of the difference over norm of the reference) of at most 1e-9; the script exits
+non-zero if any cell does not. Targets (speed-ups) are summarised at the end as PASS/FAIL, which
+never changes the exit status.
+
+Timings are medians of repeated ``time.perf_counter`` measurements; the competitors of a cell are
+timed round-robin so that the noise of a shared machine hits them alike.
+
+Run (from the repository root, with the ``bench`` extras -- torch and jax -- installed)::
+
+    python benchmarks/bench_core.py                  # full run, a few minutes on 2 cores
+    python benchmarks/bench_core.py --quick          # no N=50000, fewer repeats
+    python benchmarks/bench_core.py --nets swimmer,walker2d --sizes 1,500
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+import hapg
+
+# Float64 everywhere: the peers must reproduce hapg to 1e-9, which float32 cannot.
+jax.config.update("jax_enable_x64", True)
+# torch.func.jvp loads torch's forward-AD decompositions through torch.jit.script, which warns
+# that it is deprecated; that is torch's own business, not this benchmark's.
+warnings.filterwarnings(
+    "ignore", message=r".*torch\.jit\.script.* is deprecated", category=FutureWarning
+)
+
+FloatArray = NDArray[np.float64]
+
+#: Relative error (||x - ref|| / ||ref||) above which a cell fails the accuracy check.
+TOLERANCE = 1e-9
+#: Steps per trajectory; the last trajectory of a batch is shorter when N is not a multiple.
+TRAJ_LEN = 500
+#: Threads given to PyTorch (the machine this was written for has 2 cores).
+TORCH_THREADS = 2
+#: Fixed seed of every random input, so that runs are comparable.
+SEED = 0
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+# --------------------------------------------------------------------------------------------
+# Networks and inputs
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Net:
+    """A Gaussian MLP policy's shape."""
+
+    name: str
+    obs_dim: int
+    hidden: tuple[int, ...]
+    act_dim: int
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        """Layer widths from the observation to the action mean."""
+        return (self.obs_dim, *self.hidden, self.act_dim)
+
+    @property
+    def layers(self) -> list[tuple[int, int, int]]:
+        """(offset of W_l in theta, fan_in, fan_out) per layer; b_l follows W_l directly."""
+        out, offset = [], 0
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            out.append((offset, fan_in, fan_out))
+            offset += fan_in * fan_out + fan_out
+        return out
+
+    def hapg_terms_flops(self, n: int) -> float:
+        """Floating-point operations of one ``hapg_terms`` call on ``n`` rows (GEMMs only).
+
+        The dual-number pass does, per layer, GEMM-sized products of the primal and of the
+        tangent: 3 in the forward (h W, dh W, h dW) and 6 in the reverse (h^T g, dh^T g,
+        h^T dg for the weight gradient and its tangent; g W^T, dg W^T, g dW^T for the input
+        gradient and its tangent), 9 in all. The first layer's input is the observation, which
+        has no tangent and needs no gradient, leaving 4 (h W, h dW, h^T g, h^T dg). Each product
+        is fan_in * fan_out multiply-adds per row, i.e. 2 flops per multiply-add. Elementwise
+        work (tanh, the Gaussian head) is ignored, so this slightly undercounts.
+        """
+        macs = [fan_in * fan_out for _, fan_in, fan_out in self.layers]
+        products = 4 * macs[0] + 9 * sum(macs[1:])
+        return 2.0 * n * products
+
+
+NETS: dict[str, Net] = {
+    net.name.lower(): net
+    for net in (
+        Net("Swimmer", 8, (32, 32), 2),
+        Net("Walker2d", 17, (64, 64), 6),
+        Net("Humanoid", 348, (100, 50, 25), 17),
+    )
+}
+SIZES: tuple[int, ...] = (1, 500, 5000, 50000)
+
+
+@dataclass
+class Batch:
+    """One batch of random inputs in the core's flat format, plus trajectory ids for peers."""
+
+    obs: FloatArray  # (N, obs_dim)
+    actions: FloatArray  # (N, act_dim)
+    weights: FloatArray  # (N,)
+    lengths: NDArray[np.int64]  # (n_traj,), sums to N
+    traj_id: NDArray[np.int64]  # (N,), the trajectory of each row
+    v: FloatArray  # (d,)
+
+
+def trajectory_lengths(n: int) -> NDArray[np.int64]:
+    """Trajectories of TRAJ_LEN steps back to back, with a shorter last one if needed."""
+    lengths = [TRAJ_LEN] * (n // TRAJ_LEN)
+    if n % TRAJ_LEN:
+        lengths.append(n % TRAJ_LEN)
+    return np.asarray(lengths, dtype=np.int64)
+
+
+def make_batch(net: Net, n: int, d: int, seed: int) -> Batch:
+    """Random obs, actions and weights ~ N(0, 1) and a direction v ~ N(0, 1) * 1e-2."""
+    rng = np.random.default_rng(seed)
+    lengths = trajectory_lengths(n)
+    return Batch(
+        obs=rng.standard_normal((n, net.obs_dim)),
+        actions=rng.standard_normal((n, net.act_dim)),
+        weights=rng.standard_normal(n),
+        lengths=lengths,
+        traj_id=np.repeat(np.arange(len(lengths), dtype=np.int64), lengths),
+        v=rng.standard_normal(d) * 1e-2,
+    )
+
+
+def make_policy(net: Net, seed: int) -> hapg.GaussianMLPPolicy:
+    """The hapg policy with its default init, then perturbed so biases and lam are non-zero.
+
+    (At the default init the biases are 0 and lam = log(init_std) = 0, which would leave the
+    e^{-lam} factors of the Gaussian head untested.)
+    """
+    policy = hapg.GaussianMLPPolicy(
+        net.obs_dim, net.act_dim, hidden_sizes=net.hidden, init_std=1.0, seed=seed
+    )
+    rng = np.random.default_rng(seed + 1)
+    theta = policy.get_params()
+    policy.set_params(theta + 0.1 * rng.standard_normal(theta.shape))
+    return policy
+
+
+# --------------------------------------------------------------------------------------------
+# PyTorch peer
+# --------------------------------------------------------------------------------------------
+
+
+def torch_log_prob(
+    theta: torch.Tensor, net: Net, obs: torch.Tensor, actions: torch.Tensor
+) -> torch.Tensor:
+    """Per-row log pi(a | s) from the flat theta (sliced into layers, so grads stay flat)."""
+    h = obs
+    last = len(net.layers) - 1
+    for i, (offset, fan_in, fan_out) in enumerate(net.layers):
+        w = theta[offset : offset + fan_in * fan_out].reshape(fan_in, fan_out)
+        b = theta[offset + fan_in * fan_out : offset + fan_in * fan_out + fan_out]
+        h = torch.addmm(b, h, w)  # b + h @ W in one kernel
+        if i < last:
+            h = torch.tanh(h)
+    lam = theta[-net.act_dim :]
+    z = (actions - h) * torch.exp(-lam)
+    return -0.5 * (z * z).sum(dim=1) - lam.sum() - 0.5 * net.act_dim * LOG_2PI
+
+
+@dataclass
+class TorchInputs:
+    """A batch as torch tensors (zero-copy views of the numpy arrays)."""
+
+    theta: torch.Tensor
+    obs: torch.Tensor
+    actions: torch.Tensor
+    weights: torch.Tensor
+    traj_id: torch.Tensor
+    n_traj: int
+    v: torch.Tensor
+
+    @classmethod
+    def of(cls, theta: FloatArray, batch: Batch) -> TorchInputs:
+        return cls(
+            theta=torch.from_numpy(theta.copy()),
+            obs=torch.from_numpy(batch.obs),
+            actions=torch.from_numpy(batch.actions),
+            weights=torch.from_numpy(batch.weights),
+            traj_id=torch.from_numpy(batch.traj_id),
+            n_traj=len(batch.lengths),
+            v=torch.from_numpy(batch.v),
+        )
+
+
+def torch_terms_func(net: Net, x: TorchInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    """(g, delta) with torch.func: jvp over grad for (g, Hv), a jvp for c, a grad for the cross.
+
+    delta = sum_tau c_tau g_tau + H v, with c_tau = sum_{h in tau} grad(log pi_h) . v; the cross
+    term sum_tau c_tau g_tau is grad of sum_i c[tau(i)] w_i log pi_i with c held constant.
+    """
+
+    def log_prob(th: torch.Tensor) -> torch.Tensor:
+        return torch_log_prob(th, net, x.obs, x.actions)
+
+    def surrogate(th: torch.Tensor) -> torch.Tensor:
+        return (x.weights * log_prob(th)).sum()
+
+    g, hv = torch.func.jvp(torch.func.grad(surrogate), (x.theta,), (x.v,))
+    _, dlogp = torch.func.jvp(log_prob, (x.theta,), (x.v,))  # grad(log pi_i) . v per row
+    c = torch.zeros(x.n_traj, dtype=dlogp.dtype).index_add_(0, x.traj_id, dlogp)
+    cw = c[x.traj_id] * x.weights
+
+    def cross_surrogate(th: torch.Tensor) -> torch.Tensor:
+        return (cw * log_prob(th)).sum()
+
+    cross = torch.func.grad(cross_surrogate)(x.theta)
+    return g, cross + hv
+
+
+def torch_terms_double_backward(net: Net, x: TorchInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    """(g, delta) with double backward, fused: Hv and the per-row jvp come from one pass.
+
+    s(u) = J^T u (J the Jacobian of the per-row log-probs) is built with create_graph=True at
+    u = w, which gives g = s(w). Back-propagating v through s gives, at once, d(s.v)/dtheta =
+    sum_i w_i H_i v and d(s.v)/du = J v, the per-row directional derivatives (the "double vjp"
+    trick for a jvp). A last backward through the first graph gives the cross term.
+    """
+    theta = x.theta.detach().requires_grad_(True)
+    u = x.weights.clone().requires_grad_(True)
+    logp = torch_log_prob(theta, net, x.obs, x.actions)
+    (g,) = torch.autograd.grad(logp, theta, u, create_graph=True)
+    hv, dlogp = torch.autograd.grad(g, (theta, u), x.v, retain_graph=True)
+    c = torch.zeros(x.n_traj, dtype=dlogp.dtype).index_add_(0, x.traj_id, dlogp)
+    (cross,) = torch.autograd.grad(logp, theta, c[x.traj_id] * x.weights)
+    return g.detach(), cross + hv
+
+
+def torch_grad(net: Net, x: TorchInputs) -> torch.Tensor:
+    """Plain policy gradient sum_i w_i grad log pi_i, by one backward pass."""
+    theta = x.theta.detach().requires_grad_(True)
+    logp = torch_log_prob(theta, net, x.obs, x.actions)
+    (g,) = torch.autograd.grad(logp, theta, x.weights)
+    return g
+
+
+def torch_forward_fns(net: Net, theta: FloatArray) -> dict[str, Callable[[torch.Tensor], Any]]:
+    """Two ways to compute the action mean of one observation in torch, without autograd."""
+    ws, bs = [], []
+    for offset, fan_in, fan_out in net.layers:
+        ws.append(
+            torch.from_numpy(theta[offset : offset + fan_in * fan_out].reshape(fan_in, fan_out))
+        )
+        bs.append(
+            torch.from_numpy(theta[offset + fan_in * fan_out : offset + fan_in * fan_out + fan_out])
+        )
+
+    modules: list[torch.nn.Module] = []
+    for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+        linear = torch.nn.Linear(w.shape[0], w.shape[1], dtype=torch.float64)
+        with torch.no_grad():
+            linear.weight.copy_(w.T)  # nn.Linear stores (out, in)
+            linear.bias.copy_(b)
+        modules.append(linear)
+        if i < len(ws) - 1:
+            modules.append(torch.nn.Tanh())
+    sequential = torch.nn.Sequential(*modules).eval()
+
+    def manual(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            h = obs
+            for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+                h = torch.addmv(b, w.T, h)  # b + W^T h for a single row
+                if i < len(ws) - 1:
+                    h = torch.tanh(h)
+            return h
+
+    def nn_sequential(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return sequential(obs)
+
+    return {"manual": manual, "nn.Sequential": nn_sequential}
+
+
+# --------------------------------------------------------------------------------------------
+# JAX peer
+# --------------------------------------------------------------------------------------------
+
+
+def jax_terms_fn(net: Net, n_traj: int) -> Callable[..., Any]:
+    """A jit-compiled (theta, obs, actions, weights, traj_id, v) -> (g, delta) for one net.
+
+    jvp over grad gives (g, Hv); a jvp of the per-row log-probs and a sorted segment_sum give
+    c_tau; a grad of sum_i c[tau(i)] w_i log pi_i gives the cross term. The layer shapes and the
+    number of segments are static (closed over), so XLA sees fixed shapes.
+    """
+    last = len(net.layers) - 1
+
+    def log_prob(theta: jax.Array, obs: jax.Array, actions: jax.Array) -> jax.Array:
+        h = obs
+        for i, (offset, fan_in, fan_out) in enumerate(net.layers):
+            w = theta[offset : offset + fan_in * fan_out].reshape(fan_in, fan_out)
+            b = theta[offset + fan_in * fan_out : offset + fan_in * fan_out + fan_out]
+            h = h @ w + b
+            if i < last:
+                h = jnp.tanh(h)
+        lam = theta[-net.act_dim :]
+        z = (actions - h) * jnp.exp(-lam)
+        return -0.5 * jnp.sum(z * z, axis=1) - jnp.sum(lam) - 0.5 * net.act_dim * LOG_2PI
+
+    def terms(
+        theta: jax.Array,
+        obs: jax.Array,
+        actions: jax.Array,
+        weights: jax.Array,
+        traj_id: jax.Array,
+        v: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        def logp(th: jax.Array) -> jax.Array:
+            return log_prob(th, obs, actions)
+
+        def surrogate(th: jax.Array) -> jax.Array:
+            return jnp.sum(weights * logp(th))
+
+        g, hv = jax.jvp(jax.grad(surrogate), (theta,), (v,))
+        _, dlogp = jax.jvp(logp, (theta,), (v,))
+        c = jax.ops.segment_sum(dlogp, traj_id, num_segments=n_traj, indices_are_sorted=True)
+        cw = jax.lax.stop_gradient(c[traj_id] * weights)
+        cross = jax.grad(lambda th: jnp.sum(cw * logp(th)))(theta)
+        return g, cross + hv
+
+    return jax.jit(terms)
+
+
+# --------------------------------------------------------------------------------------------
+# Timing
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TimingPolicy:
+    """How much to repeat: at least ``min_repeats`` and ``min_total`` seconds per function, but
+    no more than ``max_total`` seconds (and never fewer than 3 repeats) for slow functions."""
+
+    min_repeats: int
+    min_total: float
+    max_total: float
+    #: Calls per repeat are raised until one repeat lasts this long (for microsecond calls).
+    min_repeat_time: float = 2e-3
+
+
+FULL = TimingPolicy(min_repeats=7, min_total=0.3, max_total=3.0)
+QUICK = TimingPolicy(min_repeats=3, min_total=0.05, max_total=0.6)
+
+
+@dataclass
+class Timing:
+    """Median seconds per call over ``repeats`` repeats of ``number`` calls each."""
+
+    median: float
+    repeats: int
+    number: int
+
+
+def _time_calls(fn: Callable[[], Any], number: int) -> float:
+    start = time.perf_counter()
+    for _ in range(number):
+        fn()
+    return (time.perf_counter() - start) / number
+
+
+def time_group(fns: dict[str, Callable[[], Any]], policy: TimingPolicy) -> dict[str, Timing]:
+    """Time several functions round-robin (one repeat of each in turn) and take medians.
+
+    Every function must already be warm (called once). Interleaving keeps a burst of load from
+    other users of the machine from landing on one competitor only.
+    """
+    plan: dict[str, tuple[int, int]] = {}
+    for name, fn in fns.items():
+        number, per_call = 1, _time_calls(fn, 1)
+        while per_call * number < policy.min_repeat_time:
+            number = max(number + 1, math.ceil(policy.min_repeat_time / max(per_call, 1e-9)))
+            per_call = _time_calls(fn, number)
+        per_repeat = per_call * number
+        repeats = max(policy.min_repeats, math.ceil(policy.min_total / per_repeat))
+        if repeats * per_repeat > policy.max_total:
+            repeats = max(3, min(repeats, int(policy.max_total / per_repeat)))
+        plan[name] = (number, repeats)
+
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for round_ in range(max(repeats for _, repeats in plan.values())):
+        for name, fn in fns.items():
+            number, repeats = plan[name]
+            if round_ < repeats:
+                samples[name].append(_time_calls(fn, number))
+    return {
+        name: Timing(statistics.median(samples[name]), plan[name][1], plan[name][0]) for name in fns
+    }
+
+
+def fmt_time(seconds: float) -> str:
+    """Milliseconds, or microseconds below 1 ms; the unit is part of the string."""
+    if seconds < 1e-3:
+        return f"{seconds * 1e6:.1f} µs"
+    return f"{seconds * 1e3:.2f} ms"
+
+
+def rel_err(x: Any, ref: Any) -> float:
+    """||x - ref|| / ||ref|| in float64 (inputs may be numpy, torch or jax arrays)."""
+    x, ref = np.asarray(x, dtype=np.float64), np.asarray(ref, dtype=np.float64)
+    return float(np.linalg.norm(x - ref) / max(np.linalg.norm(ref), np.finfo(np.float64).tiny))
+
+
+# --------------------------------------------------------------------------------------------
+# One cell: a net at one batch size
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CellResult:
+    net: Net
+    n: int
+    times: dict[str, Timing]
+    max_err: float
+    errors: dict[str, float]
+    jax_compile: float
+
+    def t(self, name: str) -> float:
+        return self.times[name].median
+
+    @property
+    def torch_best(self) -> tuple[str, float]:
+        """The faster torch (g, delta) variant and its time."""
+        return min(
+            (("torch.func", self.t("torch.func")), ("double-bwd", self.t("torch dbl-bwd"))),
+            key=lambda kv: kv[1],
+        )
+
+    @property
+    def peer_best(self) -> float:
+        return min(self.torch_best[1], self.t("jax"))
+
+    @property
+    def speedup(self) -> float:
+        return self.peer_best / self.t("hapg_terms")
+
+    @property
+    def terms_over_grad(self) -> float:
+        return self.t("hapg_terms") / self.t("hapg grad")
+
+
+def run_cell(net: Net, n: int, timing: TimingPolicy) -> CellResult:
+    """Verify hapg against every peer on one (net, N), then time them all side by side."""
+    policy = make_policy(net, SEED)
+    theta = policy.get_params()
+    b = make_batch(net, n, policy.num_params, SEED + n)
+    tx = TorchInputs.of(theta, b)
+
+    # JAX inputs on the device up front so that no host-to-device copy is timed.
+    jax_fn = jax_terms_fn(net, len(b.lengths))
+    jx = [jnp.asarray(a) for a in (theta, b.obs, b.actions, b.weights, b.traj_id, b.v)]
+    start = time.perf_counter()
+    jax.block_until_ready(jax_fn(*jx))  # compiles
+    jax_compile = time.perf_counter() - start
+
+    def run_jax() -> Any:
+        return jax.block_until_ready(jax_fn(*jx))
+
+    fns: dict[str, Callable[[], Any]] = {
+        "hapg log_prob": lambda: policy.log_prob(b.obs, b.actions),
+        "hapg grad": lambda: policy.grad(b.obs, b.actions, b.weights),
+        "hapg_terms": lambda: policy.hapg_terms(b.obs, b.actions, b.weights, b.lengths, b.v),
+        "torch.func": lambda: torch_terms_func(net, tx),
+        "torch dbl-bwd": lambda: torch_terms_double_backward(net, tx),
+        "torch grad": lambda: torch_grad(net, tx),
+        "jax": run_jax,
+    }
+
+    # Accuracy first (these calls also warm everything up).
+    out = {name: fn() for name, fn in fns.items()}
+    g, delta = out["hapg_terms"]
+    errors = {
+        "log_prob/torch": rel_err(
+            out["hapg log_prob"], torch_log_prob(tx.theta, net, tx.obs, tx.actions)
+        ),
+        "grad/torch": rel_err(out["hapg grad"], out["torch grad"]),
+        "g/grad": rel_err(g, out["hapg grad"]),
+    }
+    for peer in ("torch.func", "torch dbl-bwd", "jax"):
+        errors[f"g/{peer}"] = rel_err(g, out[peer][0])
+        errors[f"delta/{peer}"] = rel_err(delta, out[peer][1])
+    # The two torch variants and JAX must also agree with each other, or the reference is moot.
+    errors["delta torch.func/jax"] = rel_err(out["torch.func"][1], out["jax"][1])
+    max_err = max(errors.values())
+    worst = max(errors, key=lambda k: errors[k])
+    status = "OK" if max_err <= TOLERANCE else "FAIL"
+    print(
+        f"[verify] {net.name:9s} N={n:<6d} max rel err {max_err:.1e} ({worst}) {status}",
+        flush=True,
+    )
+    if max_err > TOLERANCE:
+        detail = ", ".join(f"{k}={e:.2e}" for k, e in errors.items())
+        sys.exit(f"ACCURACY FAILURE: {net.name} N={n}: {detail} (tolerance {TOLERANCE:.0e})")
+
+    times = time_group(fns, timing)
+    return CellResult(net, n, times, max_err, errors, jax_compile)
+
+
+@dataclass
+class SampleResult:
+    net: Net
+    sample: float
+    mode: float
+    torch_forward: float
+    torch_variant: str
+
+    @property
+    def ratio(self) -> float:
+        return self.torch_forward / self.sample
+
+
+def run_sample(net: Net, timing: TimingPolicy) -> SampleResult:
+    """Single-observation sample and mode against a torch no-grad forward of the same net."""
+    policy = make_policy(net, SEED)
+    theta = policy.get_params()
+    obs = np.random.default_rng(SEED).standard_normal(net.obs_dim)
+    rng = np.random.default_rng(SEED)
+    torch_obs = torch.from_numpy(obs)
+    forwards = torch_forward_fns(net, theta)
+    for name, fwd in forwards.items():
+        err = rel_err(fwd(torch_obs), policy.mode(obs))
+        if err > TOLERANCE:
+            sys.exit(f"ACCURACY FAILURE: {net.name} torch {name} forward vs hapg mode: {err:.2e}")
+
+    fns: dict[str, Callable[[], Any]] = {
+        "sample": lambda: policy.sample(obs, rng),
+        "mode": lambda: policy.mode(obs),
+    }
+    for name, fwd in forwards.items():
+        fns[name] = lambda fwd=fwd: fwd(torch_obs)
+    for fn in fns.values():
+        fn()
+    times = time_group(fns, timing)
+    variant = min(forwards, key=lambda k: times[k].median)
+    return SampleResult(
+        net, times["sample"].median, times["mode"].median, times[variant].median, variant
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Reporting
+# --------------------------------------------------------------------------------------------
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine_info() -> str:
+    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE") if k in os.environ}
+    env_str = f" | env {env}" if env else ""
+    return (
+        f"machine: {cpu_model()} | nproc {nproc} | python {platform.python_version()} | "
+        f"hapg {hapg.__version__} ({hapg.num_threads()} threads) | "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads) | "
+        f"jax {jax.__version__} ({jax.devices()[0].platform}, x64) | numpy {np.__version__}"
+        f"{env_str}"
+    )
+
+
+def numpy_gemm_rate(timing: TimingPolicy, n: int = 1000) -> float:
+    """GFLOP/s of a float64 n x n @ n x n matmul (2 n^3 flops), the machine's BLAS ceiling.
+
+    Note: OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE may be set on this machine; if they pin OpenBLAS
+    to a generic kernel or a wrong cache size, this rate may be lower than the hardware allows.
+    """
+    rng = np.random.default_rng(SEED)
+    a, b = rng.standard_normal((n, n)), rng.standard_normal((n, n))
+    a @ b  # warm-up
+    t = time_group({"gemm": lambda: a @ b}, timing)["gemm"].median
+    return 2.0 * n**3 / t / 1e9
+
+
+def print_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
+    """A plain markdown table with right-aligned columns."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    print("| " + " | ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)) + " |")
+    print("|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|")
+    for r in rows:
+        print("| " + " | ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) + " |")
+
+
+def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) -> None:
+    print("\n## hapg_terms (g and delta) vs peers\n")
+    rows = []
+    for c in cells:
+        t_terms = c.t("hapg_terms")
+        rows.append(
+            [
+                c.net.name,
+                str(c.n),
+                fmt_time(c.t("hapg log_prob")),
+                fmt_time(c.t("hapg grad")),
+                fmt_time(t_terms),
+                fmt_time(c.torch_best[1]),
+                fmt_time(c.t("jax")),
+                f"{c.speedup:.2f}x",
+                f"{c.terms_over_grad:.2f}",
+                f"{c.n / t_terms:.3g}",
+                f"{c.net.hapg_terms_flops(c.n) / t_terms / 1e9:.2f}",
+            ]
+        )
+    print_table(
+        [
+            "net",
+            "N",
+            "hapg log_prob",
+            "hapg grad",
+            "hapg hapg_terms",
+            "torch hapg_terms",
+            "jax hapg_terms",
+            "speed-up",
+            "terms/grad",
+            "terms samples/s",
+            "terms GFLOP/s",
+        ],
+        rows,
+    )
+    print(
+        f"\nspeed-up = fastest of torch/jax over hapg hapg_terms; GFLOP/s counts the dual pass's "
+        f"GEMM-sized products (4 for the first layer, 9 for the others). numpy GEMM ceiling: "
+        f"{gemm:.1f} GFLOP/s."
+    )
+
+    print("\n## Details\n")
+    rows = []
+    for c in cells:
+        rows.append(
+            [
+                c.net.name,
+                str(c.n),
+                fmt_time(c.t("torch.func")),
+                fmt_time(c.t("torch dbl-bwd")),
+                c.torch_best[0],
+                fmt_time(c.t("torch grad")),
+                f"{c.t('torch grad') / c.t('hapg grad'):.2f}x",
+                f"{c.jax_compile:.2f} s",
+                f"{c.times['hapg_terms'].repeats}x{c.times['hapg_terms'].number}",
+                f"{c.max_err:.1e}",
+            ]
+        )
+    print_table(
+        [
+            "net",
+            "N",
+            "torch.func terms",
+            "torch dbl-bwd terms",
+            "faster torch",
+            "torch grad",
+            "grad speed-up",
+            "jax compile",
+            "hapg_terms reps",
+            "max rel err",
+        ],
+        rows,
+    )
+    print(
+        "\ngrad speed-up = torch plain gradient over hapg grad; reps = repeats x calls per "
+        "repeat; max rel err is over g and delta vs torch.func, torch double-backward and jax, "
+        "plus log_prob and grad vs torch."
+    )
+
+    print("\n## Single observation\n")
+    rows = [
+        [
+            s.net.name,
+            fmt_time(s.sample),
+            fmt_time(s.mode),
+            f"{fmt_time(s.torch_forward)} ({s.torch_variant})",
+            f"{s.ratio:.1f}x",
+        ]
+        for s in samples
+    ]
+    print_table(["net", "hapg sample", "hapg mode", "torch forward", "torch fwd / sample"], rows)
+
+    print("\n## Targets\n")
+    targets: list[tuple[str, list[str]]] = [
+        (
+            "(1) hapg_terms faster than the fastest peer in every cell",
+            [f"{c.net.name} N={c.n} ({c.speedup:.2f}x)" for c in cells if c.speedup <= 1.0],
+        ),
+        (
+            "(2) hapg_terms >= 2x the fastest peer at N <= 5000 for Swimmer and Walker2d",
+            [
+                f"{c.net.name} N={c.n} ({c.speedup:.2f}x)"
+                for c in cells
+                if c.net.name in ("Swimmer", "Walker2d") and c.n <= 5000 and c.speedup < 2.0
+            ],
+        ),
+        (
+            "(3) sample >= 10x faster than a torch forward",
+            [f"{s.net.name} ({s.ratio:.1f}x)" for s in samples if s.ratio < 10.0],
+        ),
+        (
+            "(4) hapg_terms <= 3x hapg grad",
+            [
+                f"{c.net.name} N={c.n} ({c.terms_over_grad:.2f}x)"
+                for c in cells
+                if c.terms_over_grad > 3.0
+            ],
+        ),
+    ]
+    for label, misses in targets:
+        verdict = "PASS" if not misses else "FAIL: " + ", ".join(misses)
+        print(f"- {label}: {verdict}")
+
+
+def parse_list(text: str, allowed: Sequence[str], what: str) -> list[str]:
+    items = [s.strip().lower() for s in text.split(",") if s.strip()]
+    bad = [s for s in items if s not in allowed]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown {what} {bad}; choose from {list(allowed)}")
+    return items
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="skip N=50000, fewer repeats")
+    parser.add_argument(
+        "--nets",
+        type=lambda s: parse_list(s, list(NETS), "net"),
+        default=list(NETS),
+        help="comma-separated subset of: " + ",".join(NETS),
+    )
+    parser.add_argument(
+        "--sizes",
+        type=lambda s: [int(x) for x in parse_list(s, [str(n) for n in SIZES], "size")],
+        default=None,
+        help="comma-separated subset of: " + ",".join(map(str, SIZES)),
+    )
+    args = parser.parse_args(argv)
+    timing = QUICK if args.quick else FULL
+    sizes = args.sizes or [n for n in SIZES if not (args.quick and n > 5000)]
+
+    torch.set_num_threads(TORCH_THREADS)
+    print(machine_info())
+    # The GEMM rate is only the ceiling; see numpy_gemm_rate about the OPENBLAS_* variables.
+    gemm = numpy_gemm_rate(timing)
+    print(f"numpy float64 GEMM 1000x1000 @ 1000x1000: {gemm:.1f} GFLOP/s")
+    print(f"timing: {timing}\n", flush=True)
+
+    start = time.perf_counter()
+    cells = [run_cell(NETS[name], n, timing) for name in args.nets for n in sizes]
+    samples = [run_sample(NETS[name], timing) for name in args.nets]
+    report(cells, samples, gemm)
+    print(f"\nbenchmark time: {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

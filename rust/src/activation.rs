@@ -1,0 +1,102 @@
+//! A vectorized tanh, accurate to a few units in the last place.
+//!
+//! The forward pass of the paper's nets spends more time in tanh than in its products when
+//! tanh comes from the C library (about 15 ns a call). This one evaluates, without branches so
+//! that the compiler vectorizes the loop,
+//! - for |x| < 0.625, Cephes' rational form x + x·z·P(z)/Q(z) with z = x²;
+//! - otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x, where e^y = 2^k·e^r, |r| ≤ ln2/2, and
+//!   e^r is its Taylor series to r¹³ (the first omitted term is below 4e-18).
+//!
+//! `rust/tests/activation.rs` bounds its error against the standard library's tanh.
+
+/// Cephes tanh coefficients for |x| < 0.625 (peak relative error about 2.5e-16).
+const P: [f64; 3] = [
+    -9.643_991_794_250_523e-1,
+    -9.928_772_310_019_186e1,
+    -1.614_687_684_417_084_5e3,
+];
+const Q: [f64; 3] = [
+    1.128_116_784_916_329_3e2,
+    2.235_488_390_601_004_5e3,
+    4.844_063_053_251_255e3,
+];
+/// Beyond this |x|, tanh(x) rounds to ±1 in f64.
+const SATURATE: f64 = 22.0;
+/// 1.5·2⁵²: adding it rounds a small double to the nearest integer, kept in the low mantissa bits.
+const ROUNDER: f64 = 6_755_399_441_055_744.0;
+const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+
+#[inline(always)]
+fn tanh_one(x: f64) -> f64 {
+    let a = x.abs().min(SATURATE);
+    // Small branch: x + x z P(z) / Q(z), Q monic.
+    let z = a * a;
+    let p = (P[0] * z + P[1]) * z + P[2];
+    let q = ((z + Q[0]) * z + Q[1]) * z + Q[2];
+    // Both branches are `base + num / den`; choosing before the division saves one.
+    // Large branch: e^{2a} = 2^k e^r.
+    let y = 2.0 * a;
+    let shifted = y * std::f64::consts::LOG2_E + ROUNDER;
+    let k = shifted - ROUNDER;
+    let r = (y - k * LN2_HI) - k * LN2_LO;
+    let mut e = 1.0 / 6_227_020_800.0; // 1/13!
+    for inv_fact in [
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        e = e * r + inv_fact;
+    }
+    // 2^k from the integer in the low bits of `shifted`; k ≤ 64 here.
+    let two_k = f64::from_bits(
+        (shifted
+            .to_bits()
+            .wrapping_sub(ROUNDER.to_bits())
+            .wrapping_add(1023))
+            << 52,
+    );
+    let is_small = a < 0.625;
+    let base = if is_small { a } else { 1.0 };
+    let num = if is_small { a * z * p } else { -2.0 };
+    let den = if is_small { q } else { e * two_k + 1.0 };
+    (base + num / den).copysign(x)
+}
+
+#[inline(always)]
+fn tanh_slice_portable(values: &mut [f64]) {
+    values.iter_mut().for_each(|v| *v = tanh_one(*v));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn tanh_slice_avx2(values: &mut [f64]) {
+    tanh_slice_portable(values);
+}
+
+/// Replaces every entry of `values` by its tanh. Uses AVX2 where the CPU has it; both paths
+/// do the same operations in the same order (no fused multiply-adds), so they agree bit for bit.
+pub fn tanh_in_place(values: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { tanh_slice_avx2(values) };
+        return;
+    }
+    tanh_slice_portable(values);
+}
+
+/// tanh of one value, as [`tanh_in_place`] computes it.
+pub fn tanh(x: f64) -> f64 {
+    tanh_one(x)
+}
