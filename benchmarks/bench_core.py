@@ -427,6 +427,41 @@ def time_group(fns: dict[str, Callable[[], Any]], policy: TimingPolicy) -> dict[
     }
 
 
+class ForeignLoad:
+    """CPU used by *other* processes while a block runs, in cores (Linux only, else NaN).
+
+    The machine is shared: another user's build on one of 2 cores can make a library that
+    synchronises its threads at every op (torch's OpenMP) many times slower, so every cell reports
+    this number. It is the machine's busy time (/proc/stat) minus this process's own CPU time,
+    divided by the wall time.
+    """
+
+    def __init__(self) -> None:
+        self.cores = math.nan
+
+    @staticmethod
+    def _busy_seconds() -> float:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        busy = sum(fields[:8]) - idle  # user nice system idle iowait irq softirq steal
+        return busy / os.sysconf("SC_CLK_TCK")
+
+    def __enter__(self) -> ForeignLoad:
+        try:
+            self._start = (self._busy_seconds(), sum(os.times()[:2]), time.perf_counter())
+        except (OSError, ValueError, AttributeError):
+            self._start = None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._start is None:
+            return
+        busy0, own0, wall0 = self._start
+        busy, own, wall = self._busy_seconds(), sum(os.times()[:2]), time.perf_counter()
+        self.cores = max(0.0, (busy - busy0) - (own - own0)) / (wall - wall0)
+
+
 def fmt_time(seconds: float) -> str:
     """Milliseconds, or microseconds below 1 ms; the unit is part of the string."""
     if seconds < 1e-3:
@@ -453,6 +488,7 @@ class CellResult:
     max_err: float
     errors: dict[str, float]
     jax_compile: float
+    foreign_load: float
 
     def t(self, name: str) -> float:
         return self.times[name].median
@@ -531,8 +567,9 @@ def run_cell(net: Net, n: int, timing: TimingPolicy) -> CellResult:
         detail = ", ".join(f"{k}={e:.2e}" for k, e in errors.items())
         sys.exit(f"ACCURACY FAILURE: {net.name} N={n}: {detail} (tolerance {TOLERANCE:.0e})")
 
-    times = time_group(fns, timing)
-    return CellResult(net, n, times, max_err, errors, jax_compile)
+    with ForeignLoad() as load:
+        times = time_group(fns, timing)
+    return CellResult(net, n, times, max_err, errors, jax_compile, load.cores)
 
 
 @dataclass
@@ -684,6 +721,7 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
                 f"{c.jax_compile:.2f} s",
                 f"{c.times['hapg_terms'].repeats}x{c.times['hapg_terms'].number}",
                 f"{c.max_err:.1e}",
+                f"{c.foreign_load:.2f}",
             ]
         )
     print_table(
@@ -698,13 +736,15 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
             "jax compile",
             "hapg_terms reps",
             "max rel err",
+            "other load",
         ],
         rows,
     )
     print(
         "\ngrad speed-up = torch plain gradient over hapg grad; reps = repeats x calls per "
         "repeat; max rel err is over g and delta vs torch.func, torch double-backward and jax, "
-        "plus log_prob and grad vs torch."
+        "plus log_prob and grad vs torch; other load = CPU cores used by other processes "
+        "while the cell was timed (above ~0.2 the cell's timings, torch's most, are suspect)."
     )
 
     print("\n## Single observation\n")
@@ -750,6 +790,9 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
     for label, misses in targets:
         verdict = "PASS" if not misses else "FAIL: " + ", ".join(misses)
         print(f"- {label}: {verdict}")
+    loaded = [f"{c.net.name} N={c.n} ({c.foreign_load:.2f})" for c in cells if c.foreign_load > 0.2]
+    if loaded:
+        print(f"\nwarning: other processes used > 0.2 cores while timing: {', '.join(loaded)}")
 
 
 def parse_list(text: str, allowed: Sequence[str], what: str) -> list[str]:

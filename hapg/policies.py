@@ -21,6 +21,7 @@ rather than converted silently.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Any
 
@@ -32,12 +33,10 @@ from hapg import _core
 FloatArray = NDArray[np.float64]
 
 
-def _xavier_uniform_init(
-    sizes: Sequence[int], rng: np.random.Generator
-) -> list[FloatArray]:
+def _xavier_uniform_init(sizes: Sequence[int], rng: np.random.Generator) -> list[FloatArray]:
     """Xavier-uniform weights U(±sqrt(6 / (in + out))) and zero biases, layer by layer."""
     parts: list[FloatArray] = []
-    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+    for fan_in, fan_out in itertools.pairwise(sizes):
         bound = np.sqrt(6.0 / (fan_in + fan_out))
         parts.append(rng.uniform(-bound, bound, size=fan_in * fan_out))
         parts.append(np.zeros(fan_out))
@@ -84,9 +83,7 @@ class _MLPPolicy:
         self, obs: ArrayLike, actions: ArrayLike, weights: ArrayLike, v: ArrayLike
     ) -> FloatArray:
         """Σ_i w_i ∇²_θ log π_θ(a_i | s_i) v, shape (d,), exact (one dual-number pass)."""
-        return self._core.hvp(
-            _as_array(obs), _as_array(actions), _as_array(weights), _as_array(v)
-        )
+        return self._core.hvp(_as_array(obs), _as_array(actions), _as_array(weights), _as_array(v))
 
     def hapg_terms(
         self,
@@ -115,7 +112,9 @@ class _MLPPolicy:
         return {"args": self._init_args(), "params": self.get_params()}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self._core = self._new_core(*state["args"])
+        obs_dim, out_dim, hidden = state["args"]
+        self.hidden_sizes = tuple(hidden)
+        self._core = self._new_core(obs_dim, out_dim, self.hidden_sizes)
         self.set_params(state["params"])
 
     def _init_args(self) -> tuple[Any, ...]:

@@ -24,8 +24,9 @@ const Q: [f64; 3] = [
 const SATURATE: f64 = 22.0;
 /// 1.5·2⁵²: adding it rounds a small double to the nearest integer, kept in the low mantissa bits.
 const ROUNDER: f64 = 6_755_399_441_055_744.0;
-const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+/// ln 2 split in two, the high part with its low 32 bits zero so that k·LN2_HI is exact.
+const LN2_HI: f64 = f64::from_bits(0x3FE6_2E42_FEE0_0000);
+const LN2_LO: f64 = f64::from_bits(0x3DEA_39EF_3579_3C76);
 
 #[inline(always)]
 fn tanh_one(x: f64) -> f64 {

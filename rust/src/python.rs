@@ -232,6 +232,19 @@ macro_rules! policy_methods {
         }
 
         impl $ty {
+            /// N for an observation batch `(N, obs_dim)`, checked before the actions are read.
+            fn batch_rows(&self, obs_shape: &[usize]) -> PyResult<usize> {
+                match obs_shape {
+                    [n, d] if *d == self.policy.obs_dim() => Ok(*n),
+                    _ => Err(Error::Shape {
+                        arg: "obs",
+                        expected: format!("(N, {})", self.policy.obs_dim()),
+                        got: crate::error::shape_str(obs_shape),
+                    }
+                    .into()),
+                }
+            }
+
             fn check_vector_shape(&self, arg: &'static str, shape: &[usize]) -> PyResult<()> {
                 if shape.len() != 1 {
                     return Err(Error::Shape {
@@ -316,7 +329,7 @@ policy_methods!(GaussianMLP, {
 
 impl GaussianMLP {
     fn read_actions(&self, actions: &Bound<'_, PyAny>, obs_shape: &[usize]) -> PyResult<Vec<f64>> {
-        let n = obs_shape.first().copied().unwrap_or(0);
+        let n = self.batch_rows(obs_shape)?;
         with_f64!("actions", actions, |a| {
             check_continuous_actions(&a.data, &a.shape, n, self.policy.head().action_width())?;
             Ok(a.data.into_owned())
@@ -446,7 +459,7 @@ impl CategoricalMLP {
         actions: &Bound<'_, PyAny>,
         obs_shape: &[usize],
     ) -> PyResult<Vec<usize>> {
-        let n = obs_shape.first().copied().unwrap_or(0);
+        let n = self.batch_rows(obs_shape)?;
         let (array, shape) = array_arg::<i64>("actions", "int64", actions)?;
         let ro = array.readonly();
         Ok(check_discrete_actions(

@@ -1,0 +1,292 @@
+"""The policies' numbers: against numpy, finite differences, and their own algebra.
+
+Tolerances and where they come from:
+- numpy agreement: both sides compute the same float64 formula in different orders, with
+  tanh's that differ by at most 2 ulp; for nets of at most 3 layers of width 6 and inputs of
+  order one the forward error is below ~100·ε·(1 + |ℓ|), so 1e-12·(1 + |ℓ|) leaves a margin of 50.
+- finite differences: `reference.richardson` returns an a-posteriori bound on its own error
+  (the change between two extrapolations, plus 3ε·|f|/h of rounding); the exact value must lie
+  within 10 times that bound.
+- algebraic identities (symmetry, linearity, composition): both sides are exact in real
+  arithmetic and differ by rounding alone, which for d ≤ 200 parameters is at most about
+  d·ε ≈ 4e-14 relative to the norms involved; the tests allow 1e-11 relative to those norms.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import reference
+from hypothesis import given
+from hypothesis import strategies as st
+
+import hapg
+from hapg import CategoricalMLPPolicy, GaussianMLPPolicy
+
+EPS = np.finfo(float).eps
+
+
+def split_lengths(rng: np.random.Generator, n: int, max_len: int) -> np.ndarray:
+    lengths = []
+    while n > 0:
+        length = int(rng.integers(1, min(max_len, n) + 1))
+        lengths.append(length)
+        n -= length
+    return np.array(lengths, dtype=np.int64)
+
+
+class Case:
+    """A random policy with θ, a batch, weights, trajectory lengths and two directions."""
+
+    def __init__(self, kind: str, obs_dim: int, out: int, hidden: list[int], n: int, seed: int):
+        rng = np.random.default_rng(seed)
+        self.kind, self.n = kind, n
+        self.sizes = (obs_dim, *hidden, out)
+        if kind == "gaussian":
+            self.policy = GaussianMLPPolicy(obs_dim, out, hidden, seed=seed)
+            self.actions = rng.normal(0.0, 1.5, size=(n, out))
+        else:
+            self.policy = CategoricalMLPPolicy(obs_dim, out, hidden, seed=seed)
+            self.actions = rng.integers(0, out, size=n).astype(np.int64)
+        d = self.policy.num_params
+        theta = rng.uniform(-0.8, 0.8, size=d)
+        self.policy.set_params(theta)
+        self.theta = theta
+        self.obs = rng.normal(0.0, 1.0, size=(n, obs_dim))
+        self.weights = rng.normal(0.0, 2.0, size=n)
+        self.lengths = split_lengths(rng, n, 5)
+        self.u = rng.normal(size=d)
+        self.v = rng.normal(size=d)
+
+    def at(self, theta: np.ndarray):
+        """The same policy at another θ."""
+        clone = pickle.loads(pickle.dumps(self.policy))
+        clone.set_params(theta)
+        return clone
+
+    def reference_log_prob(self, theta: np.ndarray) -> np.ndarray:
+        if self.kind == "gaussian":
+            return reference.gaussian_log_prob(theta, self.sizes, self.obs, self.actions)
+        return reference.categorical_log_prob(theta, self.sizes, self.obs, self.actions)
+
+
+@st.composite
+def cases(draw, kinds=("gaussian", "categorical")) -> Case:
+    kind = draw(st.sampled_from(kinds))
+    obs_dim = draw(st.integers(1, 5))
+    out = draw(st.integers(1, 3) if kind == "gaussian" else st.integers(1, 4))
+    hidden = draw(st.lists(st.integers(1, 6), max_size=2))
+    n = draw(st.integers(1, 12))
+    return Case(kind, obs_dim, out, hidden, n, draw(st.integers(0, 2**32 - 1)))
+
+
+@given(cases())
+def test_log_prob_matches_numpy(case: Case) -> None:
+    expected = case.reference_log_prob(case.theta)
+    got = case.policy.log_prob(case.obs, case.actions)
+    np.testing.assert_array_less(np.abs(got - expected), 1e-12 * (1 + np.abs(expected)))
+
+
+@given(cases())
+def test_grad_matches_finite_differences(case: Case) -> None:
+    def surrogate(theta: np.ndarray) -> float:
+        return float(case.at(theta).log_prob(case.obs, case.actions) @ case.weights)
+
+    grad = case.policy.grad(case.obs, case.actions, case.weights)
+    for i in range(case.policy.num_params):
+        e = np.zeros_like(case.theta)
+        e[i] = 1.0
+        fd, bound = reference.richardson(surrogate, case.theta, e)
+        assert abs(grad[i] - fd) <= 10 * bound, (i, grad[i], fd, bound)
+
+
+@given(cases())
+def test_hvp_matches_finite_differences_of_grad(case: Case) -> None:
+    def grad(theta: np.ndarray) -> np.ndarray:
+        return case.at(theta).grad(case.obs, case.actions, case.weights)
+
+    hv = case.policy.hvp(case.obs, case.actions, case.weights, case.v)
+    fd, bound = reference.richardson(grad, case.theta, case.v)
+    assert np.all(np.abs(hv - fd) <= 10 * bound), np.max(np.abs(hv - fd) - 10 * bound)
+
+
+@given(cases())
+def test_hessian_is_symmetric(case: Case) -> None:
+    p, args = case.policy, (case.obs, case.actions, case.weights)
+    hu, hv = p.hvp(*args, case.u), p.hvp(*args, case.v)
+    scale = np.linalg.norm(case.u) * np.linalg.norm(hv) + np.linalg.norm(case.v) * np.linalg.norm(
+        hu
+    )
+    assert abs(case.u @ hv - case.v @ hu) <= 1e-11 * scale + 1e-300
+
+
+@given(cases(), st.floats(-3, 3), st.floats(-3, 3))
+def test_hvp_is_linear_in_v(case: Case, alpha: float, beta: float) -> None:
+    p, args = case.policy, (case.obs, case.actions, case.weights)
+    hu, hv = p.hvp(*args, case.u), p.hvp(*args, case.v)
+    combined = p.hvp(*args, alpha * case.u + beta * case.v)
+    scale = abs(alpha) * np.linalg.norm(hu) + abs(beta) * np.linalg.norm(hv)
+    assert np.linalg.norm(combined - (alpha * hu + beta * hv)) <= 1e-11 * scale + 1e-300
+
+
+@given(cases())
+def test_hapg_terms_equal_per_trajectory_composition(case: Case) -> None:
+    """delta = Σ_τ (∇log p(τ)·v) g_τ + Σ_h w_h ∇²ℓ_h v, each piece from a separate call."""
+    p = case.policy
+    g, delta = p.hapg_terms(case.obs, case.actions, case.weights, case.lengths, case.v)
+    expected_g = p.grad(case.obs, case.actions, case.weights)
+    expected = p.hvp(case.obs, case.actions, case.weights, case.v)
+    parts = [np.linalg.norm(expected)]
+    start = 0
+    for length in case.lengths:
+        rows = slice(start, start + length)
+        obs, actions = case.obs[rows], case.actions[rows]
+        c_tau = p.grad(obs, actions, np.ones(length)) @ case.v
+        g_tau = p.grad(obs, actions, case.weights[rows])
+        expected += c_tau * g_tau
+        parts.append(abs(c_tau) * np.linalg.norm(g_tau))
+        start += length
+    assert np.linalg.norm(g - expected_g) <= 1e-11 * np.linalg.norm(expected_g) + 1e-300
+    assert np.linalg.norm(delta - expected) <= 1e-11 * sum(parts) + 1e-300
+
+
+@given(cases(kinds=("categorical",)))
+def test_categorical_probabilities_sum_to_one(case: Case) -> None:
+    probs = case.policy.probs(case.obs)
+    assert np.all(probs >= 0)
+    np.testing.assert_array_less(np.abs(probs.sum(axis=1) - 1), 4 * probs.shape[1] * EPS)
+    np.testing.assert_allclose(
+        np.log(probs[np.arange(case.n), case.actions]),
+        case.policy.log_prob(case.obs, case.actions),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+
+
+def test_results_do_not_depend_on_thread_count() -> None:
+    case = Case("gaussian", 6, 3, [16, 8], 3 * hapg._core.CHUNK + 5, seed=7)
+    case.lengths = split_lengths(np.random.default_rng(1), case.n, 200)
+    args = (case.obs, case.actions, case.weights, case.lengths, case.v)
+    before = hapg.num_threads()
+    try:
+        hapg.set_num_threads(1)
+        one = case.policy.hapg_terms(*args)
+        hapg.set_num_threads(2)
+        two = case.policy.hapg_terms(*args)
+    finally:
+        hapg.set_num_threads(before)
+    for a, b in zip(one, two, strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+def test_sampling_shapes_and_streams() -> None:
+    obs = np.random.default_rng(0).normal(size=(4, 5))
+    gauss = GaussianMLPPolicy(5, 2, (8,), init_std=0.5, seed=3)
+    assert gauss.mode(obs).shape == (4, 2) and gauss.mode(obs[0]).shape == (2,)
+    np.testing.assert_allclose(gauss.mode(obs[0]), gauss.mode(obs)[0], rtol=1e-13, atol=1e-15)
+    a = gauss.sample(obs, np.random.default_rng(11))
+    z = np.random.default_rng(11).standard_normal((4, 2))
+    np.testing.assert_allclose(a, gauss.mode(obs) + 0.5 * z, rtol=1e-13, atol=1e-15)
+    cat = CategoricalMLPPolicy(5, 3, (8,), seed=3)
+    assert isinstance(cat.mode(obs[0]), int) and cat.mode(obs).dtype == np.int64
+    draws = cat.sample(np.repeat(obs[:1], 20000, axis=0), np.random.default_rng(5))
+    freq = np.bincount(draws, minlength=3) / 20000
+    # Each frequency is within 5 binomial standard deviations of its probability (p ≈ 1e-6
+    # of a false failure per action).
+    p = cat.probs(obs[:1])[0]
+    assert np.all(np.abs(freq - p) <= 5 * np.sqrt(p * (1 - p) / 20000) + 1e-12)
+
+
+def test_initialization_follows_the_documented_layout() -> None:
+    policy = GaussianMLPPolicy(4, 2, (3,), init_std=0.7, seed=0)
+    layers, log_std = reference.unpack(policy.get_params(), (4, 3, 2))
+    np.testing.assert_allclose(log_std, np.log(0.7))
+    for (w, b), bound in zip(layers, [np.sqrt(6 / 7), np.sqrt(6 / 5)], strict=True):
+        assert np.all(b == 0) and np.all(np.abs(w) <= bound)
+    assert GaussianMLPPolicy(4, 2, (), seed=0).num_params == 4 * 2 + 2 + 2
+    same = GaussianMLPPolicy(4, 2, (3,), init_std=0.7, seed=0).get_params()
+    assert np.array_equal(policy.get_params(), same)
+
+
+def test_pickle_round_trip() -> None:
+    policy = CategoricalMLPPolicy(3, 4, (5,), seed=2)
+    clone = pickle.loads(pickle.dumps(policy))
+    assert np.array_equal(clone.get_params(), policy.get_params())
+    assert clone.n_actions == 4 and clone.hidden_sizes == (5,)
+
+
+GAUSS = GaussianMLPPolicy(3, 2, (4,), seed=0)
+CAT = CategoricalMLPPolicy(3, 4, (4,), seed=0)
+OBS = np.zeros((2, 3))
+ACT = np.zeros((2, 2))
+W = np.ones(2)
+V = np.zeros(GAUSS.num_params)
+LEN = np.array([2], dtype=np.int64)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (
+            lambda: GAUSS.log_prob(OBS.astype(np.float32), ACT),
+            "obs: expected a numpy array of dtype float64",
+        ),
+        (
+            lambda: GAUSS.log_prob(np.zeros((2, 4)), ACT),
+            r"obs: expected shape \(N, 3\), got \(2, 4\)",
+        ),
+        (lambda: GAUSS.log_prob(np.zeros(3), ACT), r"obs: expected shape \(N, 3\), got \(3,\)"),
+        (lambda: GAUSS.log_prob(OBS, np.zeros((3, 2))), r"actions: expected shape \(2, 2\)"),
+        (lambda: GAUSS.log_prob(np.full((2, 3), np.nan), ACT), "obs: entries must be finite"),
+        (lambda: GAUSS.log_prob(OBS, np.full((2, 2), np.inf)), "actions: entries must be finite"),
+        (lambda: GAUSS.grad(OBS, ACT, np.ones(3)), r"weights: expected shape \(2,\)"),
+        (lambda: GAUSS.grad(OBS, ACT, np.array([1.0, np.nan])), "weights: entries must be finite"),
+        (lambda: GAUSS.hvp(OBS, ACT, W, V[:-1]), "v: expected shape"),
+        (
+            lambda: GAUSS.hapg_terms(OBS, ACT, W, np.array([3], dtype=np.int64), V),
+            "lengths: they add up to 3",
+        ),
+        (
+            lambda: GAUSS.hapg_terms(OBS, ACT, W, np.array([2, 0], dtype=np.int64), V),
+            "lengths: entry 1 is 0",
+        ),
+        (
+            lambda: GAUSS.hapg_terms(OBS, ACT, W, np.array([2.0]), V),
+            "lengths: expected a numpy array of dtype int64",
+        ),
+        (lambda: GAUSS.set_params(V[:-1]), "theta: expected shape"),
+        (
+            lambda: GAUSS.set_params(np.full(GAUSS.num_params, np.nan)),
+            "theta: entries must be finite",
+        ),
+        (lambda: GAUSS.sample(np.zeros(4), np.random.default_rng()), "obs: expected shape"),
+        (
+            lambda: CAT.log_prob(OBS, np.array([0, 4])),
+            "actions: entry 1 is 4, expected an action in 0..4",
+        ),
+        (
+            lambda: CAT.log_prob(OBS, np.array([0.0, 1.0])),
+            "actions: expected a numpy array of dtype int64",
+        ),
+        (lambda: CAT.log_prob(OBS, np.array([-1, 0])), "actions: entry 0 is -1"),
+        (lambda: GaussianMLPPolicy(3, 2, (0,)), "hidden_sizes: every layer needs at least 1 unit"),
+        (
+            lambda: GaussianMLPPolicy(3, 2, init_std=0.0),
+            "init_std: expected a positive finite number",
+        ),
+        (lambda: GaussianMLPPolicy(0, 2), "obs_dim and the action count must be at least 1"),
+    ],
+)
+def test_bad_input_raises_a_value_error_naming_it(call, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_previous_parameters_survive_a_rejected_update() -> None:
+    policy = GaussianMLPPolicy(3, 2, (4,), seed=0)
+    before = policy.get_params()
+    with pytest.raises(ValueError):
+        policy.set_params(np.full(policy.num_params, np.inf))
+    assert np.array_equal(policy.get_params(), before)
