@@ -19,7 +19,9 @@ non-zero if any cell does not. Targets (speed-ups) are summarised at the end as 
 never changes the exit status.
 
 Timings are medians of repeated ``time.perf_counter`` measurements; the competitors of a cell are
-timed round-robin so that the noise of a shared machine hits them alike.
+timed round-robin so that the noise of a shared machine hits them alike. Each cell also reports
+the CPU that other processes used while it was timed, and is re-run (``--retries``) if that was
+more than a fifth of a core.
 
 Run (from the repository root, with the ``bench`` extras -- torch and jax -- installed)::
 
@@ -66,6 +68,8 @@ TOLERANCE = 1e-9
 TRAJ_LEN = 500
 #: Threads given to PyTorch (the machine this was written for has 2 cores).
 TORCH_THREADS = 2
+#: A cell timed while other processes used more than this many cores is flagged and re-run.
+LOAD_LIMIT = 0.2
 #: Fixed seed of every random input, so that runs are comparable.
 SEED = 0
 LOG_2PI = math.log(2.0 * math.pi)
@@ -572,6 +576,29 @@ def run_cell(net: Net, n: int, timing: TimingPolicy) -> CellResult:
     return CellResult(net, n, times, max_err, errors, jax_compile, load.cores)
 
 
+def run_cell_retrying(net: Net, n: int, timing: TimingPolicy, retries: int) -> CellResult:
+    """run_cell, re-run up to ``retries`` times while other processes load the machine.
+
+    On a shared 2-core machine another user's job can take a whole core for seconds; torch's
+    per-op thread barriers then slow it down many times over, which would flatter hapg. The
+    attempt with the least foreign load is kept, and its load is reported either way.
+    """
+    best = run_cell(net, n, timing)
+    for attempt in range(retries):
+        if best.foreign_load <= LOAD_LIMIT:
+            break
+        print(
+            f"[retry]  {net.name:9s} N={n:<6d} other processes used {best.foreign_load:.2f} "
+            f"cores; re-running ({attempt + 1}/{retries})",
+            flush=True,
+        )
+        time.sleep(2.0)
+        again = run_cell(net, n, timing)
+        if again.foreign_load < best.foreign_load:
+            best = again
+    return best
+
+
 @dataclass
 class SampleResult:
     net: Net
@@ -790,9 +817,14 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
     for label, misses in targets:
         verdict = "PASS" if not misses else "FAIL: " + ", ".join(misses)
         print(f"- {label}: {verdict}")
-    loaded = [f"{c.net.name} N={c.n} ({c.foreign_load:.2f})" for c in cells if c.foreign_load > 0.2]
+    loaded = [
+        f"{c.net.name} N={c.n} ({c.foreign_load:.2f})" for c in cells if c.foreign_load > LOAD_LIMIT
+    ]
     if loaded:
-        print(f"\nwarning: other processes used > 0.2 cores while timing: {', '.join(loaded)}")
+        print(
+            f"\nwarning: other processes used > {LOAD_LIMIT} cores while timing (even after retries): "
+            f"{', '.join(loaded)}"
+        )
 
 
 def parse_list(text: str, allowed: Sequence[str], what: str) -> list[str]:
@@ -818,6 +850,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         default=None,
         help="comma-separated subset of: " + ",".join(map(str, SIZES)),
     )
+    parser.add_argument(
+        "--retries",
+        type=int,
+        default=2,
+        help=f"re-runs of a cell timed while other processes used > {LOAD_LIMIT} cores "
+        "(the least loaded attempt is kept; default 2)",
+    )
     args = parser.parse_args(argv)
     timing = QUICK if args.quick else FULL
     sizes = args.sizes or [n for n in SIZES if not (args.quick and n > 5000)]
@@ -830,7 +869,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"timing: {timing}\n", flush=True)
 
     start = time.perf_counter()
-    cells = [run_cell(NETS[name], n, timing) for name in args.nets for n in sizes]
+    cells = [
+        run_cell_retrying(NETS[name], n, timing, args.retries) for name in args.nets for n in sizes
+    ]
     samples = [run_sample(NETS[name], timing) for name in args.nets]
     report(cells, samples, gemm)
     print(f"\nbenchmark time: {time.perf_counter() - start:.0f} s")

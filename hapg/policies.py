@@ -132,6 +132,8 @@ class GaussianMLPPolicy(_MLPPolicy):
     Weights start Xavier-uniform from ``seed``, biases at zero and λ at ``log(init_std)``.
     """
 
+    _core: _core.GaussianMLP
+
     def __init__(
         self,
         obs_dim: int,
@@ -160,9 +162,9 @@ class GaussianMLPPolicy(_MLPPolicy):
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> FloatArray:
         """μ(s) + e^λ ⊙ z with z ~ N(0, I) drawn from ``rng``; shaped like :meth:`mode`."""
-        obs = _as_array(obs)
-        noise = rng.standard_normal((*obs.shape[:-1], self._core.act_dim))
-        return self._core.sample(obs, noise)
+        obs_array = _as_array(obs)
+        noise = rng.standard_normal((*obs_array.shape[:-1], self._core.act_dim))
+        return self._core.sample(obs_array, noise)
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.act_dim, self.hidden_sizes)
@@ -177,6 +179,8 @@ class CategoricalMLPPolicy(_MLPPolicy):
     log π(a | s) = o_a(s) − logsumexp(o(s)). Weights start Xavier-uniform from ``seed`` and
     biases at zero.
     """
+
+    _core: _core.CategoricalMLP
 
     def __init__(
         self,
@@ -206,8 +210,8 @@ class CategoricalMLPPolicy(_MLPPolicy):
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> Any:
         """An action drawn with one uniform from ``rng`` per observation (inverse CDF)."""
-        obs = _as_array(obs)
-        return self._core.sample(obs, rng.random(obs.shape[:-1]))
+        obs_array = _as_array(obs)
+        return self._core.sample(obs_array, rng.random(obs_array.shape[:-1]))
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.n_actions, self.hidden_sizes)
