@@ -42,7 +42,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -576,24 +576,31 @@ def run_cell(net: Net, n: int, timing: TimingPolicy) -> CellResult:
     return CellResult(net, n, times, max_err, errors, jax_compile, load.cores)
 
 
-def run_cell_retrying(net: Net, n: int, timing: TimingPolicy, retries: int) -> CellResult:
-    """run_cell, re-run up to ``retries`` times while other processes load the machine.
+class _Loaded(Protocol):
+    foreign_load: float
+
+
+R = TypeVar("R", bound=_Loaded)
+
+
+def least_loaded(label: str, attempt: Callable[[], R], retries: int) -> R:
+    """Run ``attempt``, re-running it up to ``retries`` times while other processes load the
+    machine, and keep the attempt with the least foreign load (reported either way).
 
     On a shared 2-core machine another user's job can take a whole core for seconds; torch's
-    per-op thread barriers then slow it down many times over, which would flatter hapg. The
-    attempt with the least foreign load is kept, and its load is reported either way.
+    per-op thread barriers then slow it down many times over, which would flatter hapg.
     """
-    best = run_cell(net, n, timing)
-    for attempt in range(retries):
+    best = attempt()
+    for i in range(retries):
         if best.foreign_load <= LOAD_LIMIT:
             break
         print(
-            f"[retry]  {net.name:9s} N={n:<6d} other processes used {best.foreign_load:.2f} "
-            f"cores; re-running ({attempt + 1}/{retries})",
+            f"[retry]  {label}: other processes used {best.foreign_load:.2f} cores; "
+            f"re-running ({i + 1}/{retries})",
             flush=True,
         )
         time.sleep(2.0)
-        again = run_cell(net, n, timing)
+        again = attempt()
         if again.foreign_load < best.foreign_load:
             best = again
     return best
@@ -606,6 +613,7 @@ class SampleResult:
     mode: float
     torch_forward: float
     torch_variant: str
+    foreign_load: float
 
     @property
     def ratio(self) -> float:
@@ -633,10 +641,16 @@ def run_sample(net: Net, timing: TimingPolicy) -> SampleResult:
         fns[name] = lambda fwd=fwd: fwd(torch_obs)
     for fn in fns.values():
         fn()
-    times = time_group(fns, timing)
+    with ForeignLoad() as load:
+        times = time_group(fns, timing)
     variant = min(forwards, key=lambda k: times[k].median)
     return SampleResult(
-        net, times["sample"].median, times["mode"].median, times[variant].median, variant
+        net,
+        times["sample"].median,
+        times["mode"].median,
+        times[variant].median,
+        variant,
+        load.cores,
     )
 
 
@@ -669,7 +683,13 @@ def machine_info() -> str:
     )
 
 
-def numpy_gemm_rate(timing: TimingPolicy, n: int = 1000) -> float:
+@dataclass
+class GemmRate:
+    gflops: float
+    foreign_load: float
+
+
+def numpy_gemm_rate(timing: TimingPolicy, n: int = 1000) -> GemmRate:
     """GFLOP/s of a float64 n x n @ n x n matmul (2 n^3 flops), the machine's BLAS ceiling.
 
     Note: OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE may be set on this machine; if they pin OpenBLAS
@@ -678,8 +698,9 @@ def numpy_gemm_rate(timing: TimingPolicy, n: int = 1000) -> float:
     rng = np.random.default_rng(SEED)
     a, b = rng.standard_normal((n, n)), rng.standard_normal((n, n))
     a @ b  # warm-up
-    t = time_group({"gemm": lambda: a @ b}, timing)["gemm"].median
-    return 2.0 * n**3 / t / 1e9
+    with ForeignLoad() as load:
+        t = time_group({"gemm": lambda: a @ b}, timing)["gemm"].median
+    return GemmRate(2.0 * n**3 / t / 1e9, load.cores)
 
 
 def print_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
@@ -782,10 +803,14 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
             fmt_time(s.mode),
             f"{fmt_time(s.torch_forward)} ({s.torch_variant})",
             f"{s.ratio:.1f}x",
+            f"{s.foreign_load:.2f}",
         ]
         for s in samples
     ]
-    print_table(["net", "hapg sample", "hapg mode", "torch forward", "torch fwd / sample"], rows)
+    print_table(
+        ["net", "hapg sample", "hapg mode", "torch forward", "torch fwd / sample", "other load"],
+        rows,
+    )
 
     print("\n## Targets\n")
     targets: list[tuple[str, list[str]]] = [
@@ -819,6 +844,10 @@ def report(cells: list[CellResult], samples: list[SampleResult], gemm: float) ->
         print(f"- {label}: {verdict}")
     loaded = [
         f"{c.net.name} N={c.n} ({c.foreign_load:.2f})" for c in cells if c.foreign_load > LOAD_LIMIT
+    ] + [
+        f"{s.net.name} single observation ({s.foreign_load:.2f})"
+        for s in samples
+        if s.foreign_load > LOAD_LIMIT
     ]
     if loaded:
         print(
@@ -864,16 +893,32 @@ def main(argv: Sequence[str] | None = None) -> None:
     torch.set_num_threads(TORCH_THREADS)
     print(machine_info())
     # The GEMM rate is only the ceiling; see numpy_gemm_rate about the OPENBLAS_* variables.
-    gemm = numpy_gemm_rate(timing)
-    print(f"numpy float64 GEMM 1000x1000 @ 1000x1000: {gemm:.1f} GFLOP/s")
+    gemm = least_loaded("numpy GEMM", lambda: numpy_gemm_rate(timing), args.retries)
+    print(
+        f"numpy float64 GEMM 1000x1000 @ 1000x1000: {gemm.gflops:.1f} GFLOP/s "
+        f"(other load {gemm.foreign_load:.2f} cores)"
+    )
     print(f"timing: {timing}\n", flush=True)
 
     start = time.perf_counter()
     cells = [
-        run_cell_retrying(NETS[name], n, timing, args.retries) for name in args.nets for n in sizes
+        least_loaded(
+            f"{NETS[name].name} N={n}",
+            lambda name=name, n=n: run_cell(NETS[name], n, timing),
+            args.retries,
+        )
+        for name in args.nets
+        for n in sizes
     ]
-    samples = [run_sample(NETS[name], timing) for name in args.nets]
-    report(cells, samples, gemm)
+    samples = [
+        least_loaded(
+            f"{NETS[name].name} single observation",
+            lambda name=name: run_sample(NETS[name], timing),
+            args.retries,
+        )
+        for name in args.nets
+    ]
+    report(cells, samples, gemm.gflops)
     print(f"\nbenchmark time: {time.perf_counter() - start:.0f} s")
 
 

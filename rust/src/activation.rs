@@ -5,7 +5,8 @@
 //! that the compiler vectorizes the loop,
 //! - for |x| < 0.625, Cephes' rational form x + x·z·P(z)/Q(z) with z = x²;
 //! - otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x, where e^y = 2^k·e^r, |r| ≤ ln2/2, and
-//!   e^r is its Taylor series to r¹³ (the first omitted term is below 4e-18).
+//!   e^r is its Taylor series to r¹³ (the first omitted term is below 4e-18), summed by
+//!   Estrin's scheme.
 //!
 //! `rust/tests/activation.rs` bounds its error against the standard library's tanh.
 
@@ -26,6 +27,23 @@ const SATURATE: f64 = 22.0;
 const ROUNDER: f64 = 6_755_399_441_055_744.0;
 /// ln 2 split in two, the high part with its low 32 bits zero so that k·LN2_HI is exact.
 const LN2_HI: f64 = f64::from_bits(0x3FE6_2E42_FEE0_0000);
+/// 1/i! for i = 0..=13.
+const INV_FACT: [f64; 14] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5_040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+    1.0 / 6_227_020_800.0,
+];
 const LN2_LO: f64 = f64::from_bits(0x3DEA_39EF_3579_3C76);
 
 #[inline(always)]
@@ -41,24 +59,17 @@ fn tanh_one(x: f64) -> f64 {
     let shifted = y * std::f64::consts::LOG2_E + ROUNDER;
     let k = shifted - ROUNDER;
     let r = (y - k * LN2_HI) - k * LN2_LO;
-    let mut e = 1.0 / 6_227_020_800.0; // 1/13!
-    for inv_fact in [
-        1.0 / 479_001_600.0,
-        1.0 / 39_916_800.0,
-        1.0 / 3_628_800.0,
-        1.0 / 362_880.0,
-        1.0 / 40_320.0,
-        1.0 / 5_040.0,
-        1.0 / 720.0,
-        1.0 / 120.0,
-        1.0 / 24.0,
-        1.0 / 6.0,
-        0.5,
-        1.0,
-        1.0,
-    ] {
-        e = e * r + inv_fact;
-    }
+    // Estrin's scheme for Σ_{i≤13} r^i / i!: the same terms as Horner's rule with a dependency
+    // chain of 4 products instead of 13, so that consecutive lanes overlap in the pipeline.
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let pair = |i: usize| INV_FACT[i] + INV_FACT[i + 1] * r;
+    let q0 = pair(0) + pair(2) * r2;
+    let q1 = pair(4) + pair(6) * r2;
+    let q2 = pair(8) + pair(10) * r2;
+    let q3 = pair(12);
+    let e = (q0 + q1 * r4) + (q2 + q3 * r4) * r8;
     // 2^k from the integer in the low bits of `shifted`; k ≤ 64 here.
     let two_k = f64::from_bits(
         (shifted
@@ -85,9 +96,21 @@ fn tanh_slice_avx2(values: &mut [f64]) {
     tanh_slice_portable(values);
 }
 
-/// Replaces every entry of `values` by its tanh. Uses AVX2 where the CPU has it; both paths
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn tanh_slice_avx512(values: &mut [f64]) {
+    tanh_slice_portable(values);
+}
+
+/// Replaces every entry of `values` by its tanh. Uses AVX-512 or AVX2 where the CPU has them; all paths
 /// do the same operations in the same order (no fused multiply-adds), so they agree bit for bit.
 pub fn tanh_in_place(values: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        unsafe { tanh_slice_avx512(values) };
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.

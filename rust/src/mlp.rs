@@ -107,6 +107,17 @@ fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
         columns(y, alpha, a, x);
     }
     #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn columns_avx512(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+        columns(y, alpha, a, x);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        unsafe { columns_avx512(y, alpha, a, x) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
         unsafe { columns_avx2(y, alpha, a, x) };
