@@ -285,7 +285,8 @@ impl<H: Head> Policy<H> {
                 acc,
             );
         });
-        Ok(sums[d..].to_vec())
+        let mut sums = sums;
+        Ok(sums.split_off(d))
     }
 
     /// `(g, δ)` with `g = Σ_i w_i ∇ℓ_i` and `δ = Σ_τ Δ(θ; τ, v)`, where eq. (15) for one
@@ -342,8 +343,9 @@ impl<H: Head> Policy<H> {
                 acc,
             );
         });
-        let (g, delta) = sums.split_at(d);
-        Ok((g.to_vec(), delta.to_vec()))
+        let mut g = sums;
+        let delta = g.split_off(d);
+        Ok((g, delta))
     }
 
     fn dual_forward(

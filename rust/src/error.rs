@@ -81,8 +81,19 @@ pub(crate) fn shape_str(shape: &[usize]) -> String {
 
 /// Fails with [`Error::NonFinite`] on the first entry of `values` that is NaN or infinite.
 pub(crate) fn check_finite(arg: &'static str, values: &[f64]) -> Result<()> {
-    match values.iter().position(|x| !x.is_finite()) {
-        Some(index) => Err(Error::NonFinite { arg, index }),
-        None => Ok(()),
+    // x·0 is 0 for a finite x and NaN otherwise, so the sums below are NaN exactly when some
+    // entry is bad. Eight independent sums let the loop run on vector lanes.
+    let mut sums = [0.0f64; 8];
+    let mut blocks = values.chunks_exact(8);
+    for block in &mut blocks {
+        for (s, x) in sums.iter_mut().zip(block) {
+            *s += x * 0.0;
+        }
     }
+    let tail: f64 = blocks.remainder().iter().map(|x| x * 0.0).sum();
+    if sums.iter().sum::<f64>() + tail == 0.0 {
+        return Ok(());
+    }
+    let index = values.iter().position(|x| !x.is_finite()).unwrap_or(0);
+    Err(Error::NonFinite { arg, index })
 }

@@ -62,9 +62,10 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     if a.rows == 0 || b.cols == 0 {
         return;
     }
-    if b.cols == 1 && a.row_stride == 1 && beta == 0.0 {
-        // One sample (the sampling loop): matrixmultiply would first pack all of A.
-        gemv(&mut c[..a.rows], alpha, a, b);
+    if b.cols <= FEW || (a.cols <= FEW && a.row_stride == 1) {
+        // A product with a handful of samples (or a tiny inner dimension): matrixmultiply would
+        // first pack all of A, which costs more than the product itself.
+        gemm_few(c, alpha, a, b, beta);
         return;
     }
     // SAFETY: the asserts above and in `view`/`view_t` keep every index of the three matrices,
@@ -90,40 +91,77 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     }
 }
 
-/// `y = alpha · A · x` for a column-major `A` and a column `x`, as a sum of A's columns.
-fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+/// Widths up to this take [`gemm_few`].
+const FEW: usize = 4;
+
+/// `c = alpha · a · b + beta · c` for a `b` with few columns or an `a` with few columns.
+/// A column-major `a` is summed column by column into `c` (`c[:, j] += (alpha b[k, j]) a[:, k]`);
+/// a row-major `a` (a transposed view) gives each entry as a dot product of a row with a column.
+/// Each output's sum runs in a fixed order, so results do not depend on the machine.
+fn gemm_few(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     #[inline(always)]
-    fn columns(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-        y.fill(0.0);
-        for j in 0..a.cols {
-            let xj = alpha * x.data[j * x.row_stride];
-            let col = &a.data[j * a.col_stride..j * a.col_stride + a.rows];
-            y.iter_mut().zip(col).for_each(|(yi, aij)| *yi += xj * aij);
+    fn kernel(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
+        let m = a.rows;
+        for j in 0..b.cols {
+            let cj = &mut c[j * m..(j + 1) * m];
+            if beta == 0.0 {
+                cj.fill(0.0);
+            } else if beta != 1.0 {
+                cj.iter_mut().for_each(|x| *x *= beta);
+            }
+            let bj = |k: usize| b.data[k * b.row_stride + j * b.col_stride];
+            if a.row_stride == 1 {
+                for k in 0..a.cols {
+                    let bkj = alpha * bj(k);
+                    let col = &a.data[k * a.col_stride..k * a.col_stride + m];
+                    cj.iter_mut().zip(col).for_each(|(x, aik)| *x += bkj * aik);
+                }
+            } else {
+                // Rows of `a` are contiguous (col_stride 1); 8 partial sums keep the lanes busy.
+                let bcol: Vec<f64> = (0..a.cols).map(bj).collect();
+                for (i, x) in cj.iter_mut().enumerate() {
+                    let row = &a.data[i * a.row_stride..i * a.row_stride + a.cols];
+                    let mut acc = [0.0; 8];
+                    let mut chunks = row.chunks_exact(8).zip(bcol.chunks_exact(8));
+                    for (r, q) in &mut chunks {
+                        for l in 0..8 {
+                            acc[l] += r[l] * q[l];
+                        }
+                    }
+                    let tail = row.len() - row.len() % 8;
+                    for k in tail..row.len() {
+                        acc[0] += row[k] * bcol[k];
+                    }
+                    let dot = ((acc[0] + acc[1]) + (acc[2] + acc[3]))
+                        + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+                    *x += alpha * dot;
+                }
+            }
         }
     }
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn columns_avx2(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-        columns(y, alpha, a, x);
+    #[target_feature(enable = "avx512f")]
+    fn kernel_avx512(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
+        kernel(c, alpha, a, b, beta);
     }
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn columns_avx512(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-        columns(y, alpha, a, x);
+    #[target_feature(enable = "avx2")]
+    fn kernel_avx2(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
+        kernel(c, alpha, a, b, beta);
     }
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU supports AVX-512F, checked just above.
-        unsafe { columns_avx512(y, alpha, a, x) };
+        unsafe { kernel_avx512(c, alpha, a, b, beta) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
-        unsafe { columns_avx2(y, alpha, a, x) };
+        unsafe { kernel_avx2(c, alpha, a, b, beta) };
         return;
     }
-    columns(y, alpha, a, x);
+    kernel(c, alpha, a, b, beta);
 }
 
 /// Where one layer's parameters sit in θ.
