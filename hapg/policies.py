@@ -161,10 +161,13 @@ class GaussianMLPPolicy(_MLPPolicy):
         return self._core.mode(_as_array(obs))
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> FloatArray:
-        """μ(s) + e^λ ⊙ z with z ~ N(0, I) drawn from ``rng``; shaped like :meth:`mode`."""
-        obs_array = _as_array(obs)
-        noise = rng.standard_normal((*obs_array.shape[:-1], self._core.act_dim))
-        return self._core.sample(obs_array, noise)
+        """μ(s) + e^λ ⊙ z with z ~ N(0, I); shaped like :meth:`mode`.
+
+        z comes from ``rng``'s bit generator by the Box–Muller transform, drawn in the core:
+        the same ``rng`` state gives the same actions, but not the numbers that
+        ``rng.standard_normal`` would have given.
+        """
+        return self._core.sample(_as_array(obs), rng)
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.act_dim, self.hidden_sizes)
@@ -209,9 +212,9 @@ class CategoricalMLPPolicy(_MLPPolicy):
         return self._core.mode(_as_array(obs))
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> Any:
-        """An action drawn with one uniform from ``rng`` per observation (inverse CDF)."""
-        obs_array = _as_array(obs)
-        return self._core.sample(obs_array, rng.random(obs_array.shape[:-1]))
+        """An action per observation, by inverse CDF with one uniform draw from ``rng``'s bit
+        generator each (drawn in the core)."""
+        return self._core.sample(_as_array(obs), rng)
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.n_actions, self.hidden_sizes)

@@ -181,22 +181,50 @@ def test_results_do_not_depend_on_thread_count() -> None:
         assert a.tobytes() == b.tobytes()
 
 
-def test_sampling_shapes_and_streams() -> None:
+def test_sampling_shapes_and_reproducibility() -> None:
     obs = np.random.default_rng(0).normal(size=(4, 5))
     gauss = GaussianMLPPolicy(5, 2, (8,), init_std=0.5, seed=3)
     assert gauss.mode(obs).shape == (4, 2) and gauss.mode(obs[0]).shape == (2,)
     np.testing.assert_allclose(gauss.mode(obs[0]), gauss.mode(obs)[0], rtol=1e-13, atol=1e-15)
-    a = gauss.sample(obs, np.random.default_rng(11))
-    z = np.random.default_rng(11).standard_normal((4, 2))
-    np.testing.assert_allclose(a, gauss.mode(obs) + 0.5 * z, rtol=1e-13, atol=1e-15)
+    assert gauss.sample(obs, np.random.default_rng(1)).shape == (4, 2)
+    assert gauss.sample(obs[0], np.random.default_rng(1)).shape == (2,)
+    a, b = (gauss.sample(obs, np.random.default_rng(11)) for _ in range(2))
+    assert np.array_equal(a, b)
+    rng = np.random.default_rng(11)
+    assert not np.array_equal(gauss.sample(obs, rng), gauss.sample(obs, rng))
     cat = CategoricalMLPPolicy(5, 3, (8,), seed=3)
     assert isinstance(cat.mode(obs[0]), int) and cat.mode(obs).dtype == np.int64
-    draws = cat.sample(np.repeat(obs[:1], 20000, axis=0), np.random.default_rng(5))
-    freq = np.bincount(draws, minlength=3) / 20000
-    # Each frequency is within 5 binomial standard deviations of its probability (p ≈ 1e-6
-    # of a false failure per action).
+    assert isinstance(cat.sample(obs[0], np.random.default_rng(0)), int)
+    assert np.array_equal(
+        cat.sample(obs, np.random.default_rng(2)), cat.sample(obs, np.random.default_rng(2))
+    )
+
+
+def test_gaussian_samples_have_the_policy_distribution() -> None:
+    """Standardized samples (a − μ)/σ have mean 0, variance 1 and no correlation.
+
+    With n = 40000 draws the sample mean has standard deviation 1/√n, the sample variance
+    √(2/n) and the sample correlation 1/√n; each check allows 5 of those (a false failure has
+    probability about 6e-7 per check), and a fixed seed makes the test repeatable.
+    """
+    n, k = 40_000, 3
+    policy = GaussianMLPPolicy(4, k, (6,), init_std=0.3, seed=1)
+    obs = np.repeat(np.random.default_rng(0).normal(size=(1, 4)), n, axis=0)
+    z = (policy.sample(obs, np.random.default_rng(123)) - policy.mode(obs)) / 0.3
+    assert np.all(np.abs(z.mean(axis=0)) < 5 / np.sqrt(n))
+    assert np.all(np.abs(z.var(axis=0) - 1) < 5 * np.sqrt(2 / n))
+    corr = np.corrcoef(z.T)[np.triu_indices(k, 1)]
+    assert np.all(np.abs(corr) < 5 / np.sqrt(n))
+
+
+def test_categorical_samples_have_the_policy_distribution() -> None:
+    """Each action's frequency is within 5 binomial standard deviations of its probability."""
+    n = 20_000
+    cat = CategoricalMLPPolicy(5, 3, (8,), seed=3)
+    obs = np.repeat(np.random.default_rng(0).normal(size=(1, 5)), n, axis=0)
+    freq = np.bincount(cat.sample(obs, np.random.default_rng(5)), minlength=3) / n
     p = cat.probs(obs[:1])[0]
-    assert np.all(np.abs(freq - p) <= 5 * np.sqrt(p * (1 - p) / 20000) + 1e-12)
+    assert np.all(np.abs(freq - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12)
 
 
 def test_initialization_follows_the_documented_layout() -> None:
@@ -262,6 +290,8 @@ LEN = np.array([2], dtype=np.int64)
             "theta: entries must be finite",
         ),
         (lambda: GAUSS.sample(np.zeros(4), np.random.default_rng()), "obs: expected shape"),
+        (lambda: GAUSS.sample(np.zeros(3), 42), "rng: expected a numpy.random.Generator"),
+        (lambda: CAT.sample(np.zeros(3), np.random), "rng: expected a numpy.random.Generator"),
         (
             lambda: CAT.log_prob(OBS, np.array([0, 4])),
             "actions: entry 1 is 4, expected an action in 0..4",

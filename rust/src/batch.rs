@@ -49,7 +49,52 @@ impl GaussianPolicy {
     }
 }
 
+impl GaussianPolicy {
+    /// Actions μ(s) + e^λ ⊙ z, `(N, act_dim)` row-major, with z standard normal made from
+    /// `uniform` draws in [0, 1) (see [`crate::policy::standard_normals`]).
+    pub fn sample(
+        &self,
+        theta: &Params,
+        obs: &[f64],
+        obs_shape: &[usize],
+        uniform: &mut dyn FnMut() -> f64,
+    ) -> Result<Vec<f64>> {
+        let mut actions = self.output(theta, obs, obs_shape)?;
+        let mut noise = vec![0.0; actions.len()];
+        crate::policy::standard_normals(uniform, &mut noise);
+        let theta = theta.as_slice();
+        let k = self.head.out_dim();
+        let std: Vec<f64> = theta[theta.len() - k..].iter().map(|l| l.exp()).collect();
+        for (row, z) in actions.chunks_exact_mut(k).zip(noise.chunks_exact(k)) {
+            for i in 0..k {
+                row[i] += std[i] * z[i];
+            }
+        }
+        Ok(actions)
+    }
+}
+
 impl CategoricalPolicy {
+    /// One action per observation, drawn by inverse CDF with one `uniform` draw in [0, 1) each.
+    pub fn sample(
+        &self,
+        theta: &Params,
+        obs: &[f64],
+        obs_shape: &[usize],
+        uniform: &mut dyn FnMut() -> f64,
+    ) -> Result<Vec<usize>> {
+        let logits = self.output(theta, obs, obs_shape)?;
+        let m = self.head.out_dim();
+        let mut p = vec![0.0; m];
+        Ok(logits
+            .chunks_exact(m)
+            .map(|row| {
+                crate::policy::softmax(row, &mut p);
+                crate::policy::inverse_cdf(&p, uniform())
+            })
+            .collect())
+    }
+
     /// Categorical policy with layers `[obs_dim, hidden…, n_actions]` giving the logits.
     pub fn categorical(obs_dim: usize, hidden: &[usize], n_actions: usize) -> Result<Self> {
         Policy::with_head(obs_dim, hidden, Categorical::new(n_actions), n_actions)

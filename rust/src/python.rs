@@ -10,11 +10,14 @@ use crate::batch::{
 use crate::error::Error;
 use crate::policy::Head;
 use numpy::ndarray::Array2;
+use numpy::npyffi::random::bitgen_t;
 use numpy::{
     Element, IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
+use pyo3::intern;
 use pyo3::prelude::*;
+use pyo3::types::PyCapsule;
 use std::borrow::Cow;
 
 /// See the comment on `mimalloc` in Cargo.toml.
@@ -76,6 +79,45 @@ macro_rules! with_f64 {
         };
         $body
     }};
+}
+
+/// Runs `f` with uniform draws in [0, 1) from the bit generator of the numpy `Generator` `rng`,
+/// through numpy's C interface for extensions (the `capsule` of `rng.bit_generator`), holding
+/// the bit generator's lock as numpy's own methods do.
+fn with_bit_generator<R>(
+    rng: &Bound<'_, PyAny>,
+    f: impl FnOnce(&mut dyn FnMut() -> f64) -> R,
+) -> PyResult<R> {
+    let py = rng.py();
+    let not_a_generator = || {
+        PyValueError::new_err(format!(
+            "rng: expected a numpy.random.Generator, got {}",
+            rng.get_type()
+                .name()
+                .map(|n| n.to_string())
+                .unwrap_or_default()
+        ))
+    };
+    let bit_generator = rng
+        .getattr(intern!(py, "bit_generator"))
+        .map_err(|_| not_a_generator())?;
+    let capsule = bit_generator
+        .getattr(intern!(py, "capsule"))
+        .map_err(|_| not_a_generator())?
+        .cast_into::<PyCapsule>()
+        .map_err(|_| not_a_generator())?;
+    let raw = capsule
+        .pointer_checked(Some(c"BitGenerator"))
+        .map_err(|_| not_a_generator())?;
+    let bitgen = raw.cast::<bitgen_t>().as_ptr();
+    let lock = bit_generator.getattr(intern!(py, "lock"))?;
+    lock.call_method0(intern!(py, "acquire"))?;
+    // SAFETY: `bitgen` points into `bit_generator`, which is alive for this whole call, and we
+    // hold its lock, so no other thread draws from the same state meanwhile.
+    let mut uniform = || unsafe { ((*bitgen).next_double)((*bitgen).state) };
+    let result = f(&mut uniform);
+    lock.call_method0(intern!(py, "release"))?;
+    Ok(result)
 }
 
 /// Observations as `(N, obs_dim)`; a single observation `(obs_dim,)` counts as N = 1.
@@ -265,7 +307,12 @@ macro_rules! policy_methods {
             fn output_for(&self, py: Python<'_>, obs: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, usize, bool)> {
                 with_f64!("obs", obs, |o| {
                     let (shape, single) = obs_shape(&o.shape);
-                    let out = py.detach(|| self.policy.output(&self.theta, &o.data, &shape))?;
+                    // Releasing the GIL costs more than one observation's forward pass.
+                    let out = if single {
+                        self.policy.output(&self.theta, &o.data, &shape)?
+                    } else {
+                        py.detach(|| self.policy.output(&self.theta, &o.data, &shape))?
+                    };
                     Ok((out, shape[0], single))
                 })
             }
@@ -298,35 +345,19 @@ policy_methods!(GaussianMLP, {
         self.actions_out(py, mean, n, single)
     }
 
-    /// μ(s) + exp(λ) ⊙ noise, with `noise` standard normal of the action batch's shape.
+    /// μ(s) + exp(λ) ⊙ z with z ~ N(0, I) drawn from the numpy `Generator` `rng`.
     fn sample<'py>(
         &self,
         py: Python<'py>,
         obs: &Bound<'py, PyAny>,
-        noise: &Bound<'py, PyAny>,
+        rng: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (mut mean, n, single) = self.output_for(py, obs)?;
-        with_f64!("noise", noise, |z| {
-            let expected: Vec<usize> = if single {
-                vec![self.act_dim]
-            } else {
-                vec![n, self.act_dim]
-            };
-            if z.shape != expected {
-                return Err(Error::Shape {
-                    arg: "noise",
-                    expected: crate::error::shape_str(&expected),
-                    got: crate::error::shape_str(&z.shape),
-                }
-                .into());
-            }
-            crate::error::check_finite("noise", &z.data)?;
-            let theta = self.theta.as_slice();
-            let log_std = &theta[theta.len() - self.act_dim..];
-            for (j, m) in mean.iter_mut().enumerate() {
-                *m += log_std[j % self.act_dim].exp() * z.data[j];
-            }
-            self.actions_out(py, mean, n, single)
+        with_f64!("obs", obs, |o| {
+            let (shape, single) = obs_shape(&o.shape);
+            let actions = with_bit_generator(rng, |uniform| {
+                self.policy.sample(&self.theta, &o.data, &shape, uniform)
+            })??;
+            self.actions_out(py, actions, shape[0], single)
         })
     }
 });
@@ -413,41 +444,20 @@ policy_methods!(CategoricalMLP, {
         })
     }
 
-    /// The action whose cumulative probability first exceeds `uniforms` (one draw in [0, 1)
-    /// per observation): an int for one observation, int64 (N,) for a batch.
+    /// An action drawn by inverse CDF with one uniform from the numpy `Generator` `rng` per
+    /// observation: an int for one observation, int64 (N,) for a batch.
     fn sample<'py>(
         &self,
         py: Python<'py>,
         obs: &Bound<'py, PyAny>,
-        uniforms: &Bound<'py, PyAny>,
+        rng: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (logits, n, single) = self.output_for(py, obs)?;
-        let m = self.n_actions;
-        with_f64!("uniforms", uniforms, |u| {
-            let expected: Vec<usize> = if single { vec![] } else { vec![n] };
-            if u.shape != expected || u.data.iter().any(|x| !(0.0..1.0).contains(x)) {
-                return Err(PyValueError::new_err(format!(
-                    "uniforms: expected shape {} with entries in [0, 1), got shape {}",
-                    crate::error::shape_str(&expected),
-                    crate::error::shape_str(&u.shape)
-                )));
-            }
-            let mut p = vec![0.0; m];
-            let picks: Vec<i64> = logits
-                .chunks_exact(m)
-                .zip(u.data.iter())
-                .map(|(row, &draw)| {
-                    crate::policy::softmax(row, &mut p);
-                    let mut cumulative = 0.0;
-                    // The last action takes whatever rounding leaves above the final sum.
-                    p.iter()
-                        .position(|&pi| {
-                            cumulative += pi;
-                            draw < cumulative
-                        })
-                        .unwrap_or(m - 1) as i64
-                })
-                .collect();
+        with_f64!("obs", obs, |o| {
+            let (shape, single) = obs_shape(&o.shape);
+            let picks = with_bit_generator(rng, |uniform| {
+                self.policy.sample(&self.theta, &o.data, &shape, uniform)
+            })??;
+            let picks: Vec<i64> = picks.into_iter().map(|a| a as i64).collect();
             Ok(if single {
                 picks[0].into_pyobject(py)?.into_any()
             } else {

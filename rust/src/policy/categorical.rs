@@ -31,6 +31,19 @@ pub(crate) fn softmax(logits: &[f64], p: &mut [f64]) -> f64 {
     max + total.ln()
 }
 
+/// The action drawn by inverse CDF: the first whose cumulative probability exceeds `draw` in
+/// [0, 1). The last action takes whatever rounding leaves above the final partial sum.
+pub fn inverse_cdf(probs: &[f64], draw: f64) -> usize {
+    let mut cumulative = 0.0;
+    probs
+        .iter()
+        .position(|&p| {
+            cumulative += p;
+            draw < cumulative
+        })
+        .unwrap_or(probs.len() - 1)
+}
+
 impl Head for Categorical {
     type Action = usize;
 

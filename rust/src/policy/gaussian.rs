@@ -22,6 +22,20 @@ impl Gaussian {
     }
 }
 
+/// Fills `out` with independent standard normal draws made from uniform draws in [0, 1) by the
+/// Box–Muller transform: z₀ = √(−2 ln u₁) cos 2πu₂, z₁ = √(−2 ln u₁) sin 2πu₂, with u₁ = 1 − draw
+/// so that the logarithm never sees 0.
+pub fn standard_normals(uniform: &mut dyn FnMut() -> f64, out: &mut [f64]) {
+    for pair in out.chunks_mut(2) {
+        let radius = (-2.0 * (1.0 - uniform()).ln()).sqrt();
+        let (sin, cos) = (std::f64::consts::TAU * uniform()).sin_cos();
+        pair[0] = radius * cos;
+        if let Some(second) = pair.get_mut(1) {
+            *second = radius * sin;
+        }
+    }
+}
+
 impl Head for Gaussian {
     type Action = f64;
 

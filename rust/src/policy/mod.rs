@@ -9,8 +9,8 @@ mod categorical;
 mod gaussian;
 
 pub(crate) use categorical::softmax;
-pub use categorical::Categorical;
-pub use gaussian::Gaussian;
+pub use categorical::{inverse_cdf, Categorical};
+pub use gaussian::{standard_normals, Gaussian};
 
 /// A distribution over actions, parametrized by the MLP output and `num_extra()` parameters of
 /// its own, which sit at the end of θ.
