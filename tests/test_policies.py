@@ -131,25 +131,72 @@ def test_hvp_is_linear_in_v(case: Case, alpha: float, beta: float) -> None:
     assert np.linalg.norm(combined - (alpha * hu + beta * hv)) <= 1e-11 * scale + 1e-300
 
 
+def composition(policy, obs, actions, weights, lengths, v):
+    """Σ_τ (∇log p(τ)·v) g_τ + Hv from separate calls, and the sizes of its parts."""
+    total = policy.hvp(obs, actions, weights, v)
+    parts = [np.linalg.norm(total)]
+    start = 0
+    for length in lengths:
+        rows = slice(start, start + length)
+        c_tau = policy.grad(obs[rows], actions[rows], np.ones(length)) @ v
+        g_tau = policy.grad(obs[rows], actions[rows], weights[rows])
+        total = total + c_tau * g_tau
+        parts.append(abs(c_tau) * np.linalg.norm(g_tau))
+        start += length
+    return total, sum(parts)
+
+
 @given(cases())
 def test_hapg_terms_equal_per_trajectory_composition(case: Case) -> None:
     """delta = Σ_τ (∇log p(τ)·v) g_τ + Σ_h w_h ∇²ℓ_h v, each piece from a separate call."""
     p = case.policy
     g, delta = p.hapg_terms(case.obs, case.actions, case.weights, case.lengths, case.v)
     expected_g = p.grad(case.obs, case.actions, case.weights)
-    expected = p.hvp(case.obs, case.actions, case.weights, case.v)
-    parts = [np.linalg.norm(expected)]
-    start = 0
-    for length in case.lengths:
-        rows = slice(start, start + length)
-        obs, actions = case.obs[rows], case.actions[rows]
-        c_tau = p.grad(obs, actions, np.ones(length)) @ case.v
-        g_tau = p.grad(obs, actions, case.weights[rows])
-        expected += c_tau * g_tau
-        parts.append(abs(c_tau) * np.linalg.norm(g_tau))
-        start += length
+    expected, scale = composition(p, case.obs, case.actions, case.weights, case.lengths, case.v)
     assert np.linalg.norm(g - expected_g) <= 1e-11 * np.linalg.norm(expected_g) + 1e-300
-    assert np.linalg.norm(delta - expected) <= 1e-11 * sum(parts) + 1e-300
+    assert np.linalg.norm(delta - expected) <= 1e-11 * scale + 1e-300
+
+
+CHUNK = hapg._core.CHUNK
+
+
+@pytest.mark.parametrize(
+    "lengths",
+    [
+        [3 * CHUNK + 7],  # one trajectory across every chunk
+        [1] * (2 * CHUNK + 3),  # one-step trajectories
+        [CHUNK, CHUNK, CHUNK + 1],  # borders on chunk borders
+        [CHUNK - 1, 2, CHUNK - 1, 5],  # trajectories that cross one border each
+        [5, 2 * CHUNK + 9, 3],  # a long one between short ones
+        # More chunks than the core keeps partial sums for (16), so that groups hold several
+        # chunks and trajectories start and end inside a group, cross groups, or span them.
+        [40 * CHUNK + 3],
+        [700, 1, 900, 3 * CHUNK, 1500, 3, CHUNK * 5],
+        [*[CHUNK // 3] * 70, 2 * CHUNK + 1],
+    ],
+    ids=[
+        "one-long",
+        "all-short",
+        "aligned",
+        "crossing",
+        "mixed",
+        "groups-one",
+        "groups-mixed",
+        "groups-short",
+    ],
+)
+@pytest.mark.parametrize("kind", ["gaussian", "categorical"])
+def test_hapg_terms_on_batches_of_several_chunks(lengths: list[int], kind: str) -> None:
+    n = sum(lengths)
+    case = Case(kind, 4, 3, [6], n, seed=n)
+    lengths_array = np.array(lengths, dtype=np.int64)
+    g, delta = case.policy.hapg_terms(case.obs, case.actions, case.weights, lengths_array, case.v)
+    expected, scale = composition(
+        case.policy, case.obs, case.actions, case.weights, lengths_array, case.v
+    )
+    expected_g = case.policy.grad(case.obs, case.actions, case.weights)
+    assert np.linalg.norm(g - expected_g) <= 1e-11 * np.linalg.norm(expected_g)
+    assert np.linalg.norm(delta - expected) <= 1e-11 * scale
 
 
 @given(cases(kinds=("categorical",)))

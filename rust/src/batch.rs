@@ -13,8 +13,8 @@
 //! Every public method checks its input and returns [`Error`] instead of panicking.
 
 use crate::error::{check_finite, shape_str, Error, Result};
-use crate::mlp::Mlp;
-use crate::parallel::{map_chunks, sum_over_chunks};
+use crate::mlp::{Mlp, ValueSink};
+use crate::parallel::{fold_chunks, map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
 use std::ops::Range;
 
@@ -315,31 +315,39 @@ impl<H: Head> Policy<H> {
         let n = self.check_obs(obs, obs_shape)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let d = self.num_params();
-        let sums = sum_over_chunks(n, 2 * d, |r, acc| {
+        let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
             let trace = self.dual_forward(theta, v, obs, actions, &r);
+            let (g, hv) = acc.split_at_mut(d);
             let zeros = vec![0.0; r.len()];
-            self.dual_backward(
-                theta,
-                v,
-                obs,
-                actions,
-                &r,
-                &trace,
+            let mut sinks = [ValueSink {
+                cols: 0..r.len(),
+                grad: g,
+            }];
+            let (w, batch) = (
                 &weights[r.clone()],
-                &zeros,
-                acc,
+                Batch {
+                    theta,
+                    v,
+                    obs,
+                    actions,
+                },
             );
+            self.dual_backward(&batch, &r, &trace, w, &zeros, &mut sinks, hv);
         });
-        let mut sums = sums;
         Ok(sums.split_off(d))
     }
 
     /// `(g, δ)` with `g = Σ_i w_i ∇ℓ_i` and `δ = Σ_τ Δ(θ; τ, v)`, where eq. (15) for one
     /// trajectory reads `Δ(θ; τ, v) = (∇log p(τ; θ)·v) g(θ; τ) + ∇²Φ(θ; τ) v`.
     ///
-    /// Computed as design.md §1 says: a dual forward pass gives `t_h = ∇ℓ_h·v` for every step;
-    /// `c_τ = Σ_{h∈τ} t_h`; a dual reverse pass seeded with `w_h + ε c_{τ(h)} w_h` returns `g` as
-    /// its value and `δ` as its tangent.
+    /// One dual forward and one dual reverse pass per chunk, as design.md §1 says: the forward
+    /// pass gives `t_h = ∇ℓ_h·v` and so `c_τ = Σ_{h∈τ} t_h`; the reverse pass, seeded with
+    /// `w_h + ε c_{τ(h)} w_h`, returns `g` as its value and `δ` as its tangent.
+    ///
+    /// A trajectory that crosses a chunk border has its `c_τ` complete only once all its chunks
+    /// are through. Its rows are seeded with `w_h` alone, the value part of their gradient,
+    /// `g_τ`, is kept apart, and `c_τ g_τ` is added to `δ` once `c_τ` is known: the same sum,
+    /// by linearity of the reverse pass in its seed.
     #[allow(clippy::too_many_arguments)]
     pub fn hapg_terms(
         &self,
@@ -358,39 +366,139 @@ impl<H: Head> Policy<H> {
         let n = self.check_obs(obs, obs_shape)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         check_lengths(lengths, n)?;
-        // Pass 1: dual forward, kept per chunk for pass 2.
-        let traces = map_chunks(n, |r| self.dual_forward(theta, v, obs, actions, &r));
-        // c_τ = ∇log p(τ; θ)·v, summed in step order; the tangent seed of step h is c_{τ(h)} w_h.
-        let mut seed_dot = vec![0.0; n];
-        let mut start = 0;
+        // starts[τ]..starts[τ + 1] are trajectory τ's rows.
+        let mut starts = Vec::with_capacity(lengths.len() + 1);
+        starts.push(0);
         for &len in lengths {
-            let steps = start..start + len as usize;
-            let c: f64 = steps
-                .clone()
-                .map(|h| traces[h / crate::parallel::CHUNK].lp_dot[h % crate::parallel::CHUNK])
-                .sum();
-            steps.clone().for_each(|h| seed_dot[h] = c * weights[h]);
-            start = steps.end;
+            starts.push(starts[starts.len() - 1] + len as usize);
         }
-        // Pass 2: dual reverse.
+        let batch = Batch {
+            theta,
+            v,
+            obs,
+            actions,
+        };
+        let parts = fold_chunks(
+            n,
+            || TermsPart::new(self.num_params()),
+            |part, r| self.hapg_terms_chunk(&batch, weights, &starts, r, part),
+        );
+        // Add up the groups in order, settling the trajectories that crossed group borders.
+        let mut total = TermsPart::new(self.num_params());
+        for part in parts {
+            add_into(&mut total.g, &part.g);
+            add_into(&mut total.delta, &part.delta);
+            for piece in part.open {
+                total.push_piece(piece);
+            }
+        }
+        if let Some(last) = total.open.pop() {
+            total.settle(last);
+        }
+        Ok((total.g, total.delta))
+    }
+
+    /// One chunk of [`Policy::hapg_terms`]: adds its share into `part`.
+    fn hapg_terms_chunk(
+        &self,
+        batch: &Batch<'_, H::Action>,
+        weights: &[f64],
+        starts: &[usize],
+        r: Range<usize>,
+        part: &mut TermsPart,
+    ) {
+        let trace = self.dual_forward(batch.theta, batch.v, batch.obs, batch.actions, &r);
+        let local = |row: usize| row - r.start;
+        // The trajectories that meet this chunk, in order.
+        let first = starts.partition_point(|&s| s <= r.start) - 1;
+        let last = starts.partition_point(|&s| s < r.end) - 1;
+        let c_of = |tau: usize| -> f64 {
+            let rows = starts[tau].max(r.start)..starts[tau + 1].min(r.end);
+            trace.lp_dot[local(rows.start)..local(rows.end)]
+                .iter()
+                .sum()
+        };
+        let inside = |tau: usize| starts[tau] >= r.start && starts[tau + 1] <= r.end;
+        // Trajectories inside the chunk get the cross term in their tangent seed.
+        let mut seed_dot = vec![0.0; r.len()];
+        for tau in first..=last {
+            if inside(tau) {
+                let c = c_of(tau);
+                for row in starts[tau]..starts[tau + 1] {
+                    seed_dot[local(row)] = c * weights[row];
+                }
+            }
+        }
+        // The others (at most the first and the last) keep their value gradient apart.
         let d = self.num_params();
-        let sums = sum_over_chunks(n, 2 * d, |r, acc| {
-            let trace = &traces[r.start / crate::parallel::CHUNK];
-            self.dual_backward(
-                theta,
-                v,
-                obs,
-                actions,
-                &r,
-                trace,
-                &weights[r.clone()],
-                &seed_dot[r.clone()],
-                acc,
-            );
+        let mut head = (!inside(first)).then(|| match part.open.pop() {
+            Some(piece) if piece.traj == first => piece,
+            other => {
+                part.open.extend(other);
+                Piece {
+                    traj: first,
+                    c: 0.0,
+                    g: vec![0.0; d],
+                    starts_in_group: false,
+                }
+            }
         });
-        let mut g = sums;
-        let delta = g.split_off(d);
-        Ok((g, delta))
+        let mut tail = (last != first && !inside(last)).then(|| Piece {
+            traj: last,
+            c: 0.0,
+            g: vec![0.0; d],
+            starts_in_group: true,
+        });
+        let head_end = if head.is_some() {
+            local(starts[first + 1].min(r.end))
+        } else {
+            0
+        };
+        let tail_start = if tail.is_some() {
+            local(starts[last])
+        } else {
+            r.len()
+        };
+        let mut sinks = Vec::with_capacity(3);
+        if let Some(piece) = head.as_mut() {
+            piece.c += c_of(first);
+            sinks.push(ValueSink {
+                cols: 0..head_end,
+                grad: &mut piece.g,
+            });
+        }
+        if head_end < tail_start {
+            sinks.push(ValueSink {
+                cols: head_end..tail_start,
+                grad: &mut part.g,
+            });
+        }
+        if let Some(piece) = tail.as_mut() {
+            piece.c += c_of(last);
+            sinks.push(ValueSink {
+                cols: tail_start..r.len(),
+                grad: &mut piece.g,
+            });
+        }
+        self.dual_backward(
+            batch,
+            &r,
+            &trace,
+            &weights[r.clone()],
+            &seed_dot,
+            &mut sinks,
+            &mut part.delta,
+        );
+        drop(sinks);
+        if let Some(piece) = head {
+            // Complete once its last row is through, if its first row was in this group too.
+            if starts[first + 1] <= r.end && piece.starts_in_group {
+                part.settle(piece);
+            } else {
+                part.open.push(piece);
+            }
+        }
+        part.open.extend(tail);
     }
 
     fn dual_forward(
@@ -403,13 +511,19 @@ impl<H: Head> Policy<H> {
     ) -> DualTrace {
         let (theta_mlp, extra) = self.split(theta);
         let (v_mlp, extra_dot) = self.split(v);
+        let n = r.len();
         let outs = self
             .mlp
-            .dual_forward(theta_mlp, v_mlp, self.rows(obs, r), r.len());
-        let mut lp = vec![0.0; r.len()];
-        let mut lp_dot = vec![0.0; r.len()];
+            .dual_forward(theta_mlp, v_mlp, self.rows(obs, r), n);
+        let (out, out_dot) = outs
+            .last()
+            .expect("an MLP has a layer")
+            .split_at(self.head.out_dim() * n);
+        let mut lp = vec![0.0; n];
+        let mut lp_dot = vec![0.0; n];
         self.head.dual_log_prob(
-            outs.last().expect("an MLP has a layer"),
+            out,
+            out_dot,
             extra,
             extra_dot,
             self.acts(actions, r),
@@ -419,57 +533,142 @@ impl<H: Head> Policy<H> {
         DualTrace { outs, lp_dot }
     }
 
-    /// Adds the value of ∂f/∂θ into `acc[..d]` and its tangent into `acc[d..]`, for
-    /// `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)` over the chunk `r`.
+    /// The reverse pass of `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)` over the chunk `r`: adds the
+    /// tangent of ∂f/∂θ into `grad_dot`, and the value of each column's share into its sink.
     #[allow(clippy::too_many_arguments)]
     fn dual_backward(
         &self,
-        theta: &[f64],
-        v: &[f64],
-        obs: &[f64],
-        actions: &[H::Action],
+        batch: &Batch<'_, H::Action>,
         r: &Range<usize>,
         trace: &DualTrace,
         s: &[f64],
         s_dot: &[f64],
-        acc: &mut [f64],
+        sinks: &mut [ValueSink<'_>],
+        grad_dot: &mut [f64],
     ) {
-        let (theta_mlp, extra) = self.split(theta);
-        let (v_mlp, extra_dot) = self.split(v);
-        let d = self.num_params();
-        let d_mlp = self.mlp.num_params();
-        let (acc_val, acc_tan) = acc.split_at_mut(d);
-        let (val_mlp, val_extra) = acc_val.split_at_mut(d_mlp);
-        let (tan_mlp, tan_extra) = acc_tan.split_at_mut(d_mlp);
-        let mut adj = vec![0.0; 2 * self.head.out_dim() * r.len()];
-        self.head.dual_seed(
-            trace.outs.last().expect("an MLP has a layer"),
-            extra,
-            extra_dot,
-            self.acts(actions, r),
-            s,
-            s_dot,
-            &mut adj,
-            val_extra,
-            tan_extra,
-        );
+        let (theta_mlp, extra) = self.split(batch.theta);
+        let (v_mlp, extra_dot) = self.split(batch.v);
+        let (n, k, d_mlp) = (r.len(), self.head.out_dim(), self.mlp.num_params());
+        let (out, out_dot) = trace
+            .outs
+            .last()
+            .expect("an MLP has a layer")
+            .split_at(k * n);
+        let actions = self.acts(batch.actions, r);
+        let w = self.head.action_width();
+        let (tan_mlp, tan_extra) = grad_dot.split_at_mut(d_mlp);
+        // The dual adjoint of the output, [tangent | value], seeded sink by sink so that the
+        // head's own parameters get each sink's value share too.
+        let mut adj = vec![0.0; 2 * k * n];
+        let (adj_tan, adj_val) = adj.split_at_mut(k * n);
+        let mut mlp_sinks = Vec::with_capacity(sinks.len());
+        for sink in sinks.iter_mut() {
+            let cols = sink.cols.clone();
+            let (grad_mlp, grad_extra) = sink.grad.split_at_mut(d_mlp);
+            let span = cols.start * k..cols.end * k;
+            self.head.dual_seed(
+                &out[span.clone()],
+                &out_dot[span.clone()],
+                extra,
+                extra_dot,
+                &actions[cols.start * w..cols.end * w],
+                &s[cols.clone()],
+                &s_dot[cols.clone()],
+                &mut adj_val[span.clone()],
+                &mut adj_tan[span],
+                grad_extra,
+                tan_extra,
+            );
+            mlp_sinks.push(ValueSink {
+                cols,
+                grad: grad_mlp,
+            });
+        }
         self.mlp.dual_backward(
             theta_mlp,
             v_mlp,
-            self.rows(obs, r),
-            r.len(),
+            self.rows(batch.obs, r),
+            n,
             &trace.outs,
             adj,
-            val_mlp,
+            &mut mlp_sinks,
             tan_mlp,
         );
     }
 }
 
-/// What pass 1 keeps of a chunk: the dual activations and `t_h = ∇ℓ_h · v`.
+/// The inputs that every chunk of a dual pass reads.
+struct Batch<'a, A> {
+    theta: &'a [f64],
+    v: &'a [f64],
+    obs: &'a [f64],
+    actions: &'a [A],
+}
+
+/// A chunk's dual activations and `t_h = ∇ℓ_h · v`.
 struct DualTrace {
     outs: Vec<Vec<f64>>,
     lp_dot: Vec<f64>,
+}
+
+/// A trajectory's share of a group of chunks, kept apart until its `c_τ` is complete.
+struct Piece {
+    traj: usize,
+    /// Σ t_h over the rows seen so far.
+    c: f64,
+    /// Σ w_h ∇ℓ_h over the rows seen so far, in θ's layout.
+    g: Vec<f64>,
+    /// Whether the trajectory's first row is in this group (then its last row settles it).
+    starts_in_group: bool,
+}
+
+/// What a group of consecutive chunks adds to `hapg_terms`.
+struct TermsPart {
+    /// Value gradient of the rows whose trajectory is settled.
+    g: Vec<f64>,
+    /// Tangent: Hv of every row, plus c_τ g_τ of the settled trajectories.
+    delta: Vec<f64>,
+    /// Unsettled trajectories, in row order.
+    open: Vec<Piece>,
+}
+
+impl TermsPart {
+    fn new(d: usize) -> Self {
+        TermsPart {
+            g: vec![0.0; d],
+            delta: vec![0.0; d],
+            open: Vec::new(),
+        }
+    }
+
+    /// Adds a complete trajectory's `g_τ` to `g` and `c_τ g_τ` to `δ`.
+    fn settle(&mut self, piece: Piece) {
+        add_into(&mut self.g, &piece.g);
+        self.delta
+            .iter_mut()
+            .zip(&piece.g)
+            .for_each(|(x, g)| *x += piece.c * g);
+    }
+
+    /// Joins `piece` to the open trajectory it continues, settling the one before otherwise.
+    fn push_piece(&mut self, piece: Piece) {
+        match self.open.pop() {
+            Some(mut current) if current.traj == piece.traj => {
+                current.c += piece.c;
+                add_into(&mut current.g, &piece.g);
+                self.open.push(current);
+            }
+            Some(current) => {
+                self.settle(current);
+                self.open.push(piece);
+            }
+            None => self.open.push(piece),
+        }
+    }
+}
+
+fn add_into(total: &mut [f64], part: &[f64]) {
+    total.iter_mut().zip(part).for_each(|(t, p)| *t += p);
 }
 
 /// Checks that every trajectory length is positive and that they add up to `n`.

@@ -333,8 +333,9 @@ impl Mlp {
     }
 
     /// Dual reverse pass. `outs` comes from [`Mlp::dual_forward`]; `adj_out` `(out, 2n)` is the
-    /// dual adjoint of the output, `[tangent | value]`, and is consumed. Adds the value of ∂f/∂θ_mlp
-    /// into `grad` and its tangent into `grad_dot`.
+    /// dual adjoint of the output, `[tangent | value]`, and is consumed. Adds the tangent of
+    /// ∂f/∂θ_mlp into `grad_dot`, and the value of each sample's share of ∂f/∂θ_mlp into the sink
+    /// whose columns hold that sample (the sinks split `0..n` into consecutive ranges).
     #[allow(clippy::too_many_arguments)]
     pub fn dual_backward(
         &self,
@@ -344,30 +345,36 @@ impl Mlp {
         n: usize,
         outs: &[Vec<f64>],
         adj_out: Vec<f64>,
-        grad: &mut [f64],
+        sinks: &mut [ValueSink<'_>],
         grad_dot: &mut [f64],
     ) {
         let mut adj = adj_out;
         for (l, layer) in self.layers.iter().enumerate().rev() {
             let (fi, fo) = (layer.fan_in, layer.fan_out);
             let span = layer.offset..layer.offset + layer.num_params();
-            let (gw, gb) = grad[span.clone()].split_at_mut(fi * fo);
-            let (gw_dot, gb_dot) = grad_dot[span].split_at_mut(fi * fo);
+            let (gw_dot, gb_dot) = grad_dot[span.clone()].split_at_mut(fi * fo);
             let (adj_tan, adj_val) = adj.split_at(fo * n);
-            if l == 0 {
-                let xt = view_t(x, fi, n);
-                gemm(gw, 1.0, &view(adj_val, fo, n), &xt, 1.0);
-                gemm(gw_dot, 1.0, &view(adj_tan, fo, n), &xt, 1.0);
-            } else {
-                let input = &outs[l - 1];
-                // value: G Aᵀ; tangent: Ġ Aᵀ + G Ȧᵀ = [Ġ | G] · [A | Ȧ]ᵀ
+            let input_val = if l == 0 { x } else { &outs[l - 1][..fi * n] };
+            // value: G Aᵀ, over each sink's columns
+            for sink in sinks.iter_mut() {
+                let (c0, c1) = (sink.cols.start, sink.cols.end);
+                let (gw, gb) = sink.grad[span.clone()].split_at_mut(fi * fo);
+                let g_cols = &adj_val[c0 * fo..c1 * fo];
+                let a_cols = &input_val[c0 * fi..c1 * fi];
                 gemm(
                     gw,
                     1.0,
-                    &view(adj_val, fo, n),
-                    &view_t(&input[..fi * n], fi, n),
+                    &view(g_cols, fo, c1 - c0),
+                    &view_t(a_cols, fi, c1 - c0),
                     1.0,
                 );
+                add_row_sums(gb, g_cols, fo, c1 - c0);
+            }
+            // tangent: Ġ Aᵀ + G Ȧᵀ = [Ġ | G] · [A | Ȧ]ᵀ (Ȧ = 0 for the input layer)
+            if l == 0 {
+                gemm(gw_dot, 1.0, &view(adj_tan, fo, n), &view_t(x, fi, n), 1.0);
+            } else {
+                let input = &outs[l - 1];
                 gemm(
                     gw_dot,
                     1.0,
@@ -376,7 +383,6 @@ impl Mlp {
                     1.0,
                 );
             }
-            add_row_sums(gb, adj_val, fo, n);
             add_row_sums(gb_dot, adj_tan, fo, n);
             if l > 0 {
                 let input = &outs[l - 1];
@@ -399,6 +405,14 @@ impl Mlp {
             }
         }
     }
+}
+
+/// Where the dual reverse pass adds the value gradient of the chunk's columns `cols`.
+pub struct ValueSink<'a> {
+    /// Chunk-local columns (samples) whose gradient goes here.
+    pub cols: std::ops::Range<usize>,
+    /// A buffer in θ_mlp's layout.
+    pub grad: &'a mut [f64],
 }
 
 /// Adds `bias` to every column of the column-major `(bias.len(), n)` matrix `z`.

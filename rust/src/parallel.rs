@@ -73,6 +73,26 @@ pub fn map_chunks<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Ve
     pool().install(|| ranges.into_par_iter().map(&f).collect())
 }
 
+/// Runs `step` on every chunk of `0..n`, group by group: each group of consecutive chunks
+/// starts from `init()` and visits its chunks in order. Returns the groups' states in order.
+pub fn fold_chunks<S: Send>(
+    n: usize,
+    init: impl Fn() -> S + Sync,
+    step: impl Fn(&mut S, Range<usize>) + Sync,
+) -> Vec<S> {
+    let ranges: Vec<Range<usize>> = chunks(n).collect();
+    let per_group = ranges.len().div_ceil(MAX_GROUPS).max(1);
+    let run_group = |group: &[Range<usize>]| {
+        let mut state = init();
+        group.iter().for_each(|r| step(&mut state, r.clone()));
+        state
+    };
+    if ranges.len() <= 1 {
+        return vec![run_group(&ranges)];
+    }
+    pool().install(|| ranges.par_chunks(per_group).map(run_group).collect())
+}
+
 /// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`
 /// zeros. The sum is taken per group of consecutive chunks, then over groups in order.
 pub fn sum_over_chunks(
@@ -80,21 +100,10 @@ pub fn sum_over_chunks(
     len: usize,
     f: impl Fn(Range<usize>, &mut [f64]) + Sync,
 ) -> Vec<f64> {
-    let ranges: Vec<Range<usize>> = chunks(n).collect();
-    let per_group = ranges.len().div_ceil(MAX_GROUPS).max(1);
-    let run_group = |group: &[Range<usize>]| {
-        let mut acc = vec![0.0; len];
-        group.iter().for_each(|r| f(r.clone(), &mut acc));
-        acc
-    };
-    if ranges.len() <= 1 {
-        return run_group(&ranges);
-    }
-    let partials: Vec<Vec<f64>> =
-        pool().install(|| ranges.par_chunks(per_group).map(run_group).collect());
-    let mut total = vec![0.0; len];
-    for partial in &partials {
-        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
+    let mut partials = fold_chunks(n, || vec![0.0; len], |acc, r| f(r, acc)).into_iter();
+    let mut total = partials.next().unwrap_or_else(|| vec![0.0; len]);
+    for partial in partials {
+        total.iter_mut().zip(&partial).for_each(|(t, p)| *t += p);
     }
     total
 }

@@ -229,8 +229,9 @@ fn categorical_derivatives_match_finite_differences() {
 #[test]
 fn multi_chunk_batches_are_exact_and_thread_count_independent() {
     let mut rng = Rng(3);
-    let n = 3 * hapg_core::parallel::CHUNK + 17;
-    let (policy, case) = gaussian_case(&mut rng, &[7], n, 150);
+    // More chunks than groups, so that groups hold several chunks.
+    let n = (hapg_core::parallel::MAX_GROUPS + 5) * hapg_core::parallel::CHUNK + 17;
+    let (policy, case) = gaussian_case(&mut rng, &[7], n, 600);
     check_derivatives(&policy, &case);
     let shape = [case.n, policy.obs_dim()];
     let theta = policy.params("theta", case.theta.clone()).unwrap();

@@ -86,7 +86,8 @@ impl Head for Categorical {
 
     fn dual_log_prob(
         &self,
-        out: &[f64],
+        logits: &[f64],
+        logits_dot: &[f64],
         _extra: &[f64],
         _extra_dot: &[f64],
         actions: &[usize],
@@ -95,7 +96,6 @@ impl Head for Categorical {
     ) {
         let m = self.n_actions;
         let n = lp.len();
-        let (logits, logits_dot) = out.split_at(m * n);
         let mut p = vec![0.0; m];
         for j in 0..n {
             let (o, o_dot) = (&logits[j * m..(j + 1) * m], &logits_dot[j * m..(j + 1) * m]);
@@ -107,20 +107,20 @@ impl Head for Categorical {
 
     fn dual_seed(
         &self,
-        out: &[f64],
+        logits: &[f64],
+        logits_dot: &[f64],
         _extra: &[f64],
         _extra_dot: &[f64],
         actions: &[usize],
         s: &[f64],
         s_dot: &[f64],
-        adj: &mut [f64],
+        adj_val: &mut [f64],
+        adj_tan: &mut [f64],
         _grad_extra: &mut [f64],
         _grad_extra_dot: &mut [f64],
     ) {
         let m = self.n_actions;
         let n = s.len();
-        let (logits, logits_dot) = out.split_at(m * n);
-        let (adj_tan, adj_val) = adj.split_at_mut(m * n);
         for j in 0..n {
             let (o, o_dot) = (&logits[j * m..(j + 1) * m], &logits_dot[j * m..(j + 1) * m]);
             let p = &mut adj_val[j * m..(j + 1) * m];

@@ -86,7 +86,8 @@ impl Head for Gaussian {
 
     fn dual_log_prob(
         &self,
-        out: &[f64],
+        mu: &[f64],
+        mu_dot: &[f64],
         log_std: &[f64],
         log_std_dot: &[f64],
         actions: &[f64],
@@ -95,7 +96,6 @@ impl Head for Gaussian {
     ) {
         let k = self.act_dim;
         let n = lp.len();
-        let (mu, mu_dot) = out.split_at(k * n);
         let inv_std: Vec<f64> = log_std.iter().map(|l| (-l).exp()).collect();
         let constant = log_std.iter().sum::<f64>() + k as f64 * HALF_LOG_2PI;
         let constant_dot: f64 = log_std_dot.iter().sum();
@@ -115,20 +115,20 @@ impl Head for Gaussian {
 
     fn dual_seed(
         &self,
-        out: &[f64],
+        mu: &[f64],
+        mu_dot: &[f64],
         log_std: &[f64],
         log_std_dot: &[f64],
         actions: &[f64],
         s: &[f64],
         s_dot: &[f64],
-        adj: &mut [f64],
+        adj_val: &mut [f64],
+        adj_tan: &mut [f64],
         grad_log_std: &mut [f64],
         grad_log_std_dot: &mut [f64],
     ) {
         let k = self.act_dim;
         let n = s.len();
-        let (mu, mu_dot) = out.split_at(k * n);
-        let (adj_tan, adj_val) = adj.split_at_mut(k * n);
         let inv_std: Vec<f64> = log_std.iter().map(|l| (-l).exp()).collect();
         for j in 0..n {
             for i in 0..k {

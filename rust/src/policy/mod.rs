@@ -40,11 +40,13 @@ pub trait Head: Sync + Send {
         grad_extra: &mut [f64],
     );
 
-    /// Dual log-probs: `out` is the dual buffer `(out_dim, 2n)` `[value | tangent]` and
-    /// `extra_dot` the tangent of `extra`. Writes `lp[j] = ℓ_j` and `lp_dot[j] = ∇ℓ_j · v`.
+    /// Dual log-probs: `out` and `out_dot` `(out_dim, n)` are the value and tangent of the
+    /// output, `extra_dot` the tangent of `extra`. Writes `lp[j] = ℓ_j` and `lp_dot[j] = ∇ℓ_j · v`.
+    #[allow(clippy::too_many_arguments)]
     fn dual_log_prob(
         &self,
         out: &[f64],
+        out_dot: &[f64],
         extra: &[f64],
         extra_dot: &[f64],
         actions: &[Self::Action],
@@ -52,19 +54,21 @@ pub trait Head: Sync + Send {
         lp_dot: &mut [f64],
     );
 
-    /// Dual seed for `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)`: writes the dual adjoint of the output
-    /// into `adj` `(out_dim, 2n)` `[tangent | value]`, and adds the value and tangent of ∂f/∂extra
-    /// into `grad_extra` and `grad_extra_dot`.
+    /// Dual seed for `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)`: writes the value and tangent of
+    /// ∂f/∂out into `adj` and `adj_dot` `(out_dim, n)`, and adds the value and tangent of
+    /// ∂f/∂extra into `grad_extra` and `grad_extra_dot`.
     #[allow(clippy::too_many_arguments)]
     fn dual_seed(
         &self,
         out: &[f64],
+        out_dot: &[f64],
         extra: &[f64],
         extra_dot: &[f64],
         actions: &[Self::Action],
         s: &[f64],
         s_dot: &[f64],
         adj: &mut [f64],
+        adj_dot: &mut [f64],
         grad_extra: &mut [f64],
         grad_extra_dot: &mut [f64],
     );
