@@ -384,13 +384,14 @@ impl<H: Head> Policy<H> {
             |part, r| self.hapg_terms_chunk(&batch, weights, &starts, r, part),
         );
         // Add up the groups in order, settling the trajectories that crossed group borders.
-        let mut total = TermsPart::new(self.num_params());
+        let mut parts = parts.into_iter();
+        let first = parts.next().expect("every batch has at least one group");
+        let mut total = TermsPart { g: first.g, delta: first.delta, open: Vec::new() };
+        first.open.into_iter().for_each(|piece| total.push_piece(piece));
         for part in parts {
             add_into(&mut total.g, &part.g);
             add_into(&mut total.delta, &part.delta);
-            for piece in part.open {
-                total.push_piece(piece);
-            }
+            part.open.into_iter().for_each(|piece| total.push_piece(piece));
         }
         if let Some(last) = total.open.pop() {
             total.settle(last);

@@ -1,8 +1,10 @@
 //! The `hapg._core` extension module: thin PyO3 bindings over [`crate::batch`].
 //!
 //! Each binding borrows its numpy arrays without copying where they are C-contiguous, checks
-//! dtypes here and everything else in the core, runs the math with the GIL released, and
+//! dtypes here and everything else in the core, runs batched math with the GIL released, and
 //! returns new numpy arrays. Every [`Error`] becomes a `ValueError` that names the argument.
+//! One observation keeps the GIL (releasing it costs more than the forward pass), and so does
+//! `sample`, which draws from a numpy `Generator` while holding its lock.
 
 use crate::batch::{
     check_continuous_actions, check_discrete_actions, CategoricalPolicy, GaussianPolicy, Params,
