@@ -47,9 +47,7 @@ impl GaussianPolicy {
     pub fn gaussian(obs_dim: usize, hidden: &[usize], act_dim: usize) -> Result<Self> {
         Policy::with_head(obs_dim, hidden, Gaussian::new(act_dim), act_dim)
     }
-}
 
-impl GaussianPolicy {
     /// Actions μ(s) + e^λ ⊙ z, `(N, act_dim)` row-major, with z standard normal made from
     /// `uniform` draws in [0, 1) (see [`crate::policy::standard_normals`]).
     pub fn sample(
@@ -386,12 +384,21 @@ impl<H: Head> Policy<H> {
         // Add up the groups in order, settling the trajectories that crossed group borders.
         let mut parts = parts.into_iter();
         let first = parts.next().expect("every batch has at least one group");
-        let mut total = TermsPart { g: first.g, delta: first.delta, open: Vec::new() };
-        first.open.into_iter().for_each(|piece| total.push_piece(piece));
+        let mut total = TermsPart {
+            g: first.g,
+            delta: first.delta,
+            open: Vec::new(),
+        };
+        first
+            .open
+            .into_iter()
+            .for_each(|piece| total.push_piece(piece));
         for part in parts {
             add_into(&mut total.g, &part.g);
             add_into(&mut total.delta, &part.delta);
-            part.open.into_iter().for_each(|piece| total.push_piece(piece));
+            part.open
+                .into_iter()
+                .for_each(|piece| total.push_piece(piece));
         }
         if let Some(last) = total.open.pop() {
             total.settle(last);

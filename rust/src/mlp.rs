@@ -116,8 +116,12 @@ fn gemm_few(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
                 // additions run in the same order as one column at a time (same bits).
                 let mut k = 0;
                 while k + 4 <= a.cols {
-                    let (b0, b1, b2, b3) =
-                        (alpha * bj(k), alpha * bj(k + 1), alpha * bj(k + 2), alpha * bj(k + 3));
+                    let (b0, b1, b2, b3) = (
+                        alpha * bj(k),
+                        alpha * bj(k + 1),
+                        alpha * bj(k + 2),
+                        alpha * bj(k + 3),
+                    );
                     let (a0, a1, a2, a3) = (col(k), col(k + 1), col(k + 2), col(k + 3));
                     for (i, x) in cj.iter_mut().enumerate() {
                         *x = *x + b0 * a0[i] + b1 * a1[i] + b2 * a2[i] + b3 * a3[i];
@@ -126,7 +130,9 @@ fn gemm_few(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
                 }
                 for k in k..a.cols {
                     let bkj = alpha * bj(k);
-                    cj.iter_mut().zip(col(k)).for_each(|(x, aik)| *x += bkj * aik);
+                    cj.iter_mut()
+                        .zip(col(k))
+                        .for_each(|(x, aik)| *x += bkj * aik);
                 }
             } else {
                 // Rows of `a` are contiguous (col_stride 1); 8 partial sums keep the lanes busy.
