@@ -15,8 +15,8 @@ argument    shape                                   meaning
 ``v``       ``(d,)`` float64                        a direction in parameter space
 =========== ======================================= ======================================
 
-Lists are turned into arrays; arrays of another dtype are refused with a ``ValueError``
-rather than converted silently.
+Lists are turned into arrays (a list of Python ints becomes int64, which the float arguments
+refuse); arrays of another dtype are refused with a ``ValueError`` rather than converted silently.
 """
 
 from __future__ import annotations

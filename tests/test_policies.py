@@ -354,11 +354,35 @@ LEN = np.array([2], dtype=np.int64)
             "init_std: expected a positive finite number",
         ),
         (lambda: GaussianMLPPolicy(0, 2), "obs_dim and the action count must be at least 1"),
+        (lambda: GaussianMLPPolicy(3, 2, (2**40,)), "too large"),
+        (lambda: GAUSS.log_prob(np.zeros((2, 3, 1)), ACT), r"obs: expected shape \(N, 3\)"),
+        (lambda: GAUSS.log_prob(np.float64(1.0), ACT), r"obs: expected shape \(N, 3\), got \(\)"),
     ],
 )
 def test_bad_input_raises_a_value_error_naming_it(call, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_empty_batches_give_zeros() -> None:
+    policy = GaussianMLPPolicy(3, 2, (4,), seed=0)
+    obs, actions, weights = np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0)
+    assert policy.log_prob(obs, actions).shape == (0,)
+    assert np.all(policy.grad(obs, actions, weights) == 0)
+    v = np.ones(policy.num_params)
+    g, delta = policy.hapg_terms(obs, actions, weights, np.zeros(0, dtype=np.int64), v)
+    assert np.all(g == 0) and np.all(delta == 0)
+
+
+def test_non_contiguous_inputs_are_read_in_logical_order() -> None:
+    case = Case("gaussian", 4, 3, [5], 9, seed=4)
+    args = (case.obs, case.actions, case.weights, case.lengths, case.v)
+    expected = case.policy.hapg_terms(*args)
+    fortran = [np.asfortranarray(a) for a in args]
+    strided = [np.repeat(a, 2, axis=0)[::2] for a in args]
+    for variant in (fortran, strided):
+        for a, b in zip(case.policy.hapg_terms(*variant), expected, strict=True):
+            assert np.array_equal(a, b)
 
 
 def test_previous_parameters_survive_a_rejected_update() -> None:

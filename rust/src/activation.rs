@@ -1,7 +1,8 @@
 //! A vectorized tanh, accurate to a few units in the last place.
 //!
 //! The forward pass of the paper's nets spends more time in tanh than in its products when
-//! tanh comes from the C library (about 15 ns a call). This one evaluates, without branches so
+//! tanh comes from the C library (about half of `log_prob`'s time in a profile of the Swimmer
+//! net). This one evaluates, without branches so
 //! that the compiler vectorizes the loop,
 //! - for |x| < 0.625, Cephes' rational form x + x·z·P(z)/Q(z) with z = x²;
 //! - otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x, where e^y = 2^k·e^r, |r| ≤ ln2/2, and
@@ -82,7 +83,13 @@ fn tanh_one(x: f64) -> f64 {
     let base = if is_small { a } else { 1.0 };
     let num = if is_small { a * z * p } else { -2.0 };
     let den = if is_small { q } else { e * two_k + 1.0 };
-    (base + num / den).copysign(x)
+    let t = (base + num / den).copysign(x);
+    // `min` above turned a NaN into 22; give the NaN back so that it is not hidden.
+    if x.is_nan() {
+        x
+    } else {
+        t
+    }
 }
 
 #[inline(always)]

@@ -246,6 +246,7 @@ impl<H: Head> Policy<H> {
         self.check_len("theta", theta.as_slice())?;
         let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
+        self.head.check_actions(actions, n)?;
         let (theta_mlp, extra) = self.split(theta);
         let parts = map_chunks(n, |r| {
             let outs = self.mlp.forward(theta_mlp, self.rows(obs, &r), r.len());
@@ -274,6 +275,7 @@ impl<H: Head> Policy<H> {
         self.check_len("theta", theta.as_slice())?;
         let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
+        self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let (theta_mlp, extra) = self.split(theta);
         let d_mlp = self.mlp.num_params();
@@ -311,6 +313,7 @@ impl<H: Head> Policy<H> {
         let theta = theta.as_slice();
         self.check_theta("v", v)?;
         let n = self.check_obs(obs, obs_shape)?;
+        self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let d = self.num_params();
         let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
@@ -362,6 +365,7 @@ impl<H: Head> Policy<H> {
         let theta = theta.as_slice();
         self.check_theta("v", v)?;
         let n = self.check_obs(obs, obs_shape)?;
+        self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         check_lengths(lengths, n)?;
         // starts[τ]..starts[τ + 1] are trajectory τ's rows.
@@ -727,7 +731,8 @@ pub fn check_discrete_actions(
         .collect()
 }
 
-/// Checks continuous actions against `(n, act_dim)` and finiteness.
+/// Checks the shape of continuous actions against `(n, act_dim)`; the policy's calls check
+/// their values.
 pub fn check_continuous_actions(
     actions: &[f64],
     shape: &[usize],
@@ -741,5 +746,5 @@ pub fn check_continuous_actions(
             got: shape_str(shape),
         });
     }
-    check_finite("actions", actions)
+    Ok(())
 }

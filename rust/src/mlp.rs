@@ -25,9 +25,15 @@ struct View<'a> {
     col_stride: usize,
 }
 
+/// Whether `data` holds a `(rows, cols)` matrix.
+fn fits(data: &[f64], rows: usize, cols: usize) -> bool {
+    rows.checked_mul(cols)
+        .is_some_and(|size| data.len() >= size)
+}
+
 /// Column-major `(rows, cols)` view of `data`.
 fn view(data: &[f64], rows: usize, cols: usize) -> View<'_> {
-    assert!(data.len() >= rows * cols, "view larger than its buffer");
+    assert!(fits(data, rows, cols), "view larger than its buffer");
     View {
         data,
         rows,
@@ -39,7 +45,7 @@ fn view(data: &[f64], rows: usize, cols: usize) -> View<'_> {
 
 /// View of the transpose of the column-major `(rows, cols)` matrix in `data`: shape `(cols, rows)`.
 fn view_t(data: &[f64], rows: usize, cols: usize) -> View<'_> {
-    assert!(data.len() >= rows * cols, "view larger than its buffer");
+    assert!(fits(data, rows, cols), "view larger than its buffer");
     View {
         data,
         rows: cols,
@@ -97,7 +103,8 @@ const FEW: usize = 4;
 /// `c = alpha · a · b + beta · c` for a `b` with few columns or an `a` with few columns.
 /// A column-major `a` is summed column by column into `c` (`c[:, j] += (alpha b[k, j]) a[:, k]`);
 /// a row-major `a` (a transposed view) gives each entry as a dot product of a row with a column.
-/// Each output's sum runs in a fixed order, so results do not depend on the machine.
+/// Each output's sum runs in a fixed order, and no path uses fused multiply-adds, so this
+/// kernel gives the same bits on every machine (matrixmultiply's kernels are picked per CPU).
 fn gemm_few(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     #[inline(always)]
     fn kernel(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
@@ -219,15 +226,23 @@ impl Mlp {
                 "layer sizes must all be at least 1, got {sizes:?}"
             )));
         }
+        let too_large = || Error::Architecture(format!("layer sizes {sizes:?} are too large"));
+        // Far below where any buffer size (at most 2·width·CHUNK per layer) could overflow.
+        if sizes.iter().any(|&s| s > 1 << 24) {
+            return Err(too_large());
+        }
         let mut layers = Vec::with_capacity(sizes.len() - 1);
-        let mut offset = 0;
+        let mut offset: usize = 0;
         for pair in sizes.windows(2) {
             let layer = Layer {
                 fan_in: pair[0],
                 fan_out: pair[1],
                 offset,
             };
-            offset += layer.num_params();
+            offset = offset
+                .checked_add(layer.num_params())
+                .filter(|&total| total <= 1 << 40)
+                .ok_or_else(too_large)?;
             layers.push(layer);
         }
         Ok(Mlp {

@@ -13,7 +13,8 @@ pub const CHUNK: usize = 128;
 /// Upper bound on the number of partial sums a batched call keeps (one per group).
 pub const MAX_GROUPS: usize = 16;
 
-static POOL: RwLock<Option<Arc<rayon::ThreadPool>>> = RwLock::new(None);
+/// The pool, or `None` when the OS refused threads (then every call runs on its caller's thread).
+static POOL: RwLock<Option<Option<Arc<rayon::ThreadPool>>>> = RwLock::new(None);
 
 fn default_threads() -> usize {
     std::env::var("HAPG_NUM_THREADS")
@@ -23,22 +24,16 @@ fn default_threads() -> usize {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
-fn build_pool(threads: usize) -> Arc<rayon::ThreadPool> {
-    let pool = rayon::ThreadPoolBuilder::new()
+fn build_pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
+    rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|i| format!("hapg-{i}"))
-        .build();
-    // Building a pool only fails if the OS refuses threads; then run on the caller's thread.
-    Arc::new(pool.unwrap_or_else(|_| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .use_current_thread()
-            .build()
-            .expect("1-thread pool")
-    }))
+        .build()
+        .ok()
+        .map(Arc::new)
 }
 
-fn pool() -> Arc<rayon::ThreadPool> {
+fn pool() -> Option<Arc<rayon::ThreadPool>> {
     if let Some(pool) = POOL.read().unwrap_or_else(|e| e.into_inner()).as_ref() {
         return pool.clone();
     }
@@ -56,7 +51,7 @@ pub fn set_num_threads(threads: usize) {
 
 /// The number of threads batched calls use.
 pub fn num_threads() -> usize {
-    pool().current_num_threads()
+    pool().map_or(1, |pool| pool.current_num_threads())
 }
 
 /// The chunks of `0..n`.
@@ -67,10 +62,10 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
 /// Runs `f` on every chunk of `0..n` and returns the results in chunk order.
 pub fn map_chunks<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
     let ranges: Vec<Range<usize>> = chunks(n).collect();
-    if ranges.len() <= 1 {
-        return ranges.into_iter().map(f).collect();
+    match pool() {
+        Some(pool) if ranges.len() > 1 => pool.install(|| ranges.into_par_iter().map(&f).collect()),
+        _ => ranges.into_iter().map(f).collect(),
     }
-    pool().install(|| ranges.into_par_iter().map(&f).collect())
 }
 
 /// Runs `step` on every chunk of `0..n`, group by group: each group of consecutive chunks
@@ -90,7 +85,10 @@ pub fn fold_chunks<S: Send>(
     if ranges.len() <= 1 {
         return vec![run_group(&ranges)];
     }
-    pool().install(|| ranges.par_chunks(per_group).map(run_group).collect())
+    match pool() {
+        Some(pool) => pool.install(|| ranges.par_chunks(per_group).map(run_group).collect()),
+        None => ranges.chunks(per_group).map(run_group).collect(),
+    }
 }
 
 /// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`

@@ -1,6 +1,6 @@
 //! The `hapg._core` extension module: thin PyO3 bindings over [`crate::batch`].
 //!
-//! Each binding borrows its numpy arrays without copying where they are C-contiguous, checks
+//! Each binding borrows its float arrays without copying where they are C-contiguous, checks
 //! dtypes here and everything else in the core, runs batched math with the GIL released, and
 //! returns new numpy arrays. Every [`Error`] becomes a `ValueError` that names the argument.
 //! One observation keeps the GIL (releasing it costs more than the forward pass), and so does
@@ -63,6 +63,16 @@ fn array_arg<'py, T: Element + Copy>(
     Ok((array.clone(), shape))
 }
 
+/// A shared borrow of `array`, or a ValueError if Rust code elsewhere holds it mutably.
+fn readonly<'py, T: Element>(
+    arg: &str,
+    array: &Bound<'py, PyArrayDyn<T>>,
+) -> PyResult<numpy::PyReadonlyArrayDyn<'py, T>> {
+    array
+        .try_readonly()
+        .map_err(|_| PyValueError::new_err(format!("{arg}: the array is being written elsewhere")))
+}
+
 /// Borrows the data of `array` in C order, copying only if it is not C-contiguous.
 fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArrayDyn<'_, T>) -> Cow<'a, [T]> {
     match array.as_slice() {
@@ -74,7 +84,7 @@ fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArrayDyn<'_, T>) -
 macro_rules! with_f64 {
     ($arg:literal, $obj:expr, |$a:ident| $body:expr) => {{
         let (array, shape) = array_arg::<f64>($arg, "float64", $obj)?;
-        let ro = array.readonly();
+        let ro = readonly($arg, &array)?;
         let $a = ArrayArg {
             data: c_order(&ro),
             shape,
@@ -114,12 +124,18 @@ fn with_bit_generator<R>(
     let bitgen = raw.cast::<bitgen_t>().as_ptr();
     let lock = bit_generator.getattr(intern!(py, "lock"))?;
     lock.call_method0(intern!(py, "acquire"))?;
+    // Released when this returns, and on any unwind too, so the Generator never stays locked.
+    struct Release<'a, 'py>(&'a Bound<'py, PyAny>);
+    impl Drop for Release<'_, '_> {
+        fn drop(&mut self) {
+            let _ = self.0.call_method0(intern!(self.0.py(), "release"));
+        }
+    }
+    let _release = Release(&lock);
     // SAFETY: `bitgen` points into `bit_generator`, which is alive for this whole call, and we
     // hold its lock, so no other thread draws from the same state meanwhile.
     let mut uniform = || unsafe { ((*bitgen).next_double)((*bitgen).state) };
-    let result = f(&mut uniform);
-    lock.call_method0(intern!(py, "release"))?;
-    Ok(result)
+    Ok(f(&mut uniform))
 }
 
 /// Observations as `(N, obs_dim)`; a single observation `(obs_dim,)` counts as N = 1.
@@ -258,7 +274,7 @@ macro_rules! policy_methods {
                         crate::error::shape_str(&lengths_shape)
                     )));
                 }
-                let lengths = lengths.readonly();
+                let lengths = readonly("lengths", &lengths)?;
                 let lengths = c_order(&lengths);
                 with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("v", v, |vv| {
                     let acts = self.read_actions(actions, &o.shape)?;
@@ -477,7 +493,7 @@ impl CategoricalMLP {
     ) -> PyResult<Vec<usize>> {
         let n = self.batch_rows(obs_shape)?;
         let (array, shape) = array_arg::<i64>("actions", "int64", actions)?;
-        let ro = array.readonly();
+        let ro = readonly("actions", &array)?;
         Ok(check_discrete_actions(
             &c_order(&ro),
             &shape,

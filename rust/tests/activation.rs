@@ -1,4 +1,5 @@
-//! The vectorized tanh against the standard library's (correctly rounded to within 1 ulp).
+//! The vectorized tanh against the standard library's (glibc's, itself within about 1 ulp),
+//! on a dense grid over [−30, 30] and copies of it scaled by 1e-3, 1e-9 and 1e-300.
 //!
 //! Bound: the rational branch has relative error ≤ 2.5e-16 (Cephes) plus about 4 roundings;
 //! the exponential branch has e^r to ~2 ulp, then one division and one subtraction whose result

@@ -303,4 +303,28 @@ fn bad_input_is_an_error_not_a_panic() {
         .unwrap_err();
     assert!(err.to_string().starts_with("v: expected shape"), "{err}");
     assert!(Policy::gaussian(3, &[0], 2).is_err());
+    assert!(Policy::gaussian(1 << 40, &[], 4).is_err());
+    // The core checks actions itself, not only the Python bindings.
+    let err = policy
+        .log_prob(&theta, &obs, &[2, 3], &[0.0; 3])
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("actions: expected shape (2, 2)"),
+        "{err}"
+    );
+    let err = policy
+        .log_prob(&theta, &obs, &[2, 3], &[0.0, 0.0, f64::NAN, 0.0])
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("actions: entries must be finite"),
+        "{err}"
+    );
+    let cat = Policy::categorical(3, &[], 4).unwrap();
+    let cat_theta = cat.params("theta", vec![0.0; cat.num_params()]).unwrap();
+    let err = cat
+        .log_prob(&cat_theta, &obs, &[2, 3], &[0, 4])
+        .unwrap_err();
+    assert!(err.to_string().contains("entry 1 is 4"), "{err}");
 }

@@ -57,6 +57,24 @@ impl Head for Categorical {
         0
     }
 
+    fn check_actions(&self, actions: &[usize], n: usize) -> crate::Result<()> {
+        if actions.len() != n {
+            return Err(crate::Error::Shape {
+                arg: "actions",
+                expected: format!("({n},)"),
+                got: format!("{} entries", actions.len()),
+            });
+        }
+        match actions.iter().position(|&a| a >= self.n_actions) {
+            Some(index) => Err(crate::Error::ActionOutOfRange {
+                index,
+                value: i64::try_from(actions[index]).unwrap_or(i64::MAX),
+                n_actions: self.n_actions,
+            }),
+            None => Ok(()),
+        }
+    }
+
     fn log_prob(&self, out: &[f64], _extra: &[f64], actions: &[usize], lp: &mut [f64]) {
         let m = self.n_actions;
         let mut p = vec![0.0; m];

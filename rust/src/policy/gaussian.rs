@@ -49,6 +49,17 @@ impl Head for Gaussian {
         self.act_dim
     }
 
+    fn check_actions(&self, actions: &[f64], n: usize) -> crate::Result<()> {
+        if Some(actions.len()) != n.checked_mul(self.act_dim) {
+            return Err(crate::Error::Shape {
+                arg: "actions",
+                expected: format!("({n}, {})", self.act_dim),
+                got: format!("{} entries", actions.len()),
+            });
+        }
+        crate::error::check_finite("actions", actions)
+    }
+
     fn log_prob(&self, out: &[f64], log_std: &[f64], actions: &[f64], lp: &mut [f64]) {
         let k = self.act_dim;
         let inv_std: Vec<f64> = log_std.iter().map(|l| (-l).exp()).collect();

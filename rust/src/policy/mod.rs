@@ -25,6 +25,9 @@ pub trait Head: Sync + Send {
     /// Parameters of the head itself (the Gaussian's log-std), stored after the MLP's in θ.
     fn num_extra(&self) -> usize;
 
+    /// Checks `actions` for `n` samples, their count and their values, naming them `actions`.
+    fn check_actions(&self, actions: &[Self::Action], n: usize) -> crate::Result<()>;
+
     /// `lp[j] = ℓ_j` for the `n` columns of `out` `(out_dim, n)`.
     fn log_prob(&self, out: &[f64], extra: &[f64], actions: &[Self::Action], lp: &mut [f64]);
 
