@@ -204,7 +204,7 @@ class CategoricalMLPPolicy(_MLPPolicy):
         return self._core.n_actions
 
     def probs(self, obs: ArrayLike) -> FloatArray:
-        """Action probabilities, shape (N, n_actions)."""
+        """Action probabilities: shape (n_actions,) for one observation, (N, n_actions) for a batch."""
         return self._core.probs(_as_array(obs))
 
     def mode(self, obs: ArrayLike) -> Any:

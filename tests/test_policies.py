@@ -242,6 +242,7 @@ def test_sampling_shapes_and_reproducibility() -> None:
     cat = CategoricalMLPPolicy(5, 3, (8,), seed=3)
     assert isinstance(cat.mode(obs[0]), int) and cat.mode(obs).dtype == np.int64
     assert isinstance(cat.sample(obs[0], np.random.default_rng(0)), int)
+    np.testing.assert_allclose(cat.probs(obs[0]), cat.probs(obs)[0], rtol=1e-13, atol=1e-16)
     assert np.array_equal(
         cat.sample(obs, np.random.default_rng(2)), cat.sample(obs, np.random.default_rng(2))
     )

@@ -100,24 +100,12 @@ impl CategoricalPolicy {
 
     /// Softmax probabilities `(N, n_actions)`, row-major, for `obs` `(N, obs_dim)`.
     pub fn probs(&self, theta: &Params, obs: &[f64], obs_shape: &[usize]) -> Result<Vec<f64>> {
-        self.check_len("theta", theta.as_slice())?;
-        let theta = theta.as_slice();
-        let n = self.check_obs(obs, obs_shape)?;
+        let mut probs = self.output(theta, obs, obs_shape)?;
         let m = self.head.out_dim();
-        let mut probs = vec![0.0; n * m];
-        for range in crate::parallel::chunks(n) {
-            let outs = self.mlp.forward(
-                theta,
-                &obs[range.start * self.obs_dim()..range.end * self.obs_dim()],
-                range.len(),
-            );
-            let logits = outs.last().map(Vec::as_slice).unwrap_or(&[]);
-            for (j, row) in probs[range.start * m..range.end * m]
-                .chunks_exact_mut(m)
-                .enumerate()
-            {
-                crate::policy::softmax(&logits[j * m..(j + 1) * m], row);
-            }
+        let mut row_probs = vec![0.0; m];
+        for row in probs.chunks_exact_mut(m) {
+            crate::policy::softmax(row, &mut row_probs);
+            row.copy_from_slice(&row_probs);
         }
         Ok(probs)
     }

@@ -424,17 +424,17 @@ policy_methods!(CategoricalMLP, {
         self.n_actions
     }
 
-    /// Action probabilities, shape (N, n_actions).
-    fn probs<'py>(
-        &self,
-        py: Python<'py>,
-        obs: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    /// Action probabilities: (n_actions,) for one observation, (N, n_actions) for a batch.
+    fn probs<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         with_f64!("obs", obs, |o| {
-            let p = py.detach(|| self.policy.probs(&self.theta, &o.data, &o.shape))?;
-            let array = Array2::from_shape_vec((o.shape[0], self.n_actions), p)
+            let (shape, single) = obs_shape(&o.shape);
+            let p = py.detach(|| self.policy.probs(&self.theta, &o.data, &shape))?;
+            if single {
+                return Ok(p.into_pyarray(py).into_any());
+            }
+            let array = Array2::from_shape_vec((shape[0], self.n_actions), p)
                 .map_err(|e| PyValueError::new_err(e.to_string()))?;
-            Ok(PyArray2::from_owned_array(py, array))
+            Ok(PyArray2::from_owned_array(py, array).into_any())
         })
     }
 
