@@ -435,11 +435,12 @@ impl<H: Head> Policy<H> {
             Some(piece) if piece.traj == first => piece,
             other => {
                 part.open.extend(other);
+                // New here: it either began before this group or begins on this chunk's first row.
                 Piece {
                     traj: first,
                     c: 0.0,
                     g: vec![0.0; d],
-                    starts_in_group: false,
+                    starts_in_group: starts[first] == r.start,
                 }
             }
         });
