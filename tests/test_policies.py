@@ -248,6 +248,20 @@ def test_sampling_shapes_and_reproducibility() -> None:
     )
 
 
+@pytest.mark.parametrize(
+    "width", [1, 2, 5, 7, 8, 9, 17, 25, 50, 63, 64, 65, 100, 127, 128, 129, 200]
+)
+def test_one_observation_matches_the_reference(width: int) -> None:
+    """One observation takes its own product kernels (blocks of rows, ragged ends, padded
+    blocks); they agree with numpy to rounding (1e-12 relative, as for log_prob above)."""
+    rng = np.random.default_rng(width)
+    for obs_dim, hidden, act_dim in [(37, (), width), (19, (width,), 3)]:
+        policy = GaussianMLPPolicy(obs_dim, act_dim, hidden, seed=width)
+        obs = rng.normal(size=obs_dim)
+        expected = reference.mlp(policy.get_params(), (obs_dim, *hidden, act_dim), obs[None])[0]
+        np.testing.assert_allclose(policy.mode(obs), expected, rtol=1e-12, atol=1e-12)
+
+
 def test_gaussian_samples_have_the_policy_distribution() -> None:
     """Standardized samples (a − μ)/σ have mean 0, variance 1 and no correlation.
 

@@ -68,6 +68,11 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
     if a.rows == 0 || b.cols == 0 {
         return;
     }
+    if b.cols == 1 && a.row_stride == 1 && beta == 0.0 {
+        // One sample through a layer (the sampling loop).
+        gemv(c, alpha, a, b);
+        return;
+    }
     if b.cols <= FEW || (a.cols <= FEW && a.row_stride == 1) {
         // A product with a handful of samples (or a tiny inner dimension): matrixmultiply would
         // first pack all of A, which costs more than the product itself.
@@ -95,6 +100,156 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
             a.rows as isize,
         );
     }
+}
+
+/// `y = alpha · A · x` for a column-major `A` and a column `x`: one sample through a layer.
+///
+/// Rows go in blocks of R (64, 32, 16 or 8, the largest that fits) whose sums stay in registers
+/// while every column of A streams past once; a ragged end is one more block, overlapping the
+/// previous one, of which only the new rows are kept. Narrower outputs (below 8) take a block
+/// of their exact width. Each row's sum runs over the columns in order.
+fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+    #[inline(always)]
+    fn block<const R: usize, const FMA: bool>(
+        y: &mut [f64],
+        r0: usize,
+        keep_from: usize,
+        alpha: f64,
+        a: &View<'_>,
+        x: &View<'_>,
+    ) {
+        let mut acc = [0.0f64; R];
+        for k in 0..a.cols {
+            let xk = alpha * x.data[k * x.row_stride];
+            let start = k * a.col_stride + r0;
+            let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
+            for i in 0..R {
+                acc[i] = if FMA {
+                    xk.mul_add(col[i], acc[i])
+                } else {
+                    acc[i] + xk * col[i]
+                };
+            }
+        }
+        y[r0 + keep_from..r0 + R].copy_from_slice(&acc[keep_from..]);
+    }
+    #[inline(always)]
+    fn blocks<const R: usize, const FMA: bool>(
+        y: &mut [f64],
+        alpha: f64,
+        a: &View<'_>,
+        x: &View<'_>,
+    ) {
+        let m = a.rows;
+        let mut r0 = 0;
+        while r0 + R <= m {
+            block::<R, FMA>(y, r0, 0, alpha, a, x);
+            r0 += R;
+        }
+        if r0 < m {
+            block::<R, FMA>(y, m - R, R - (m - r0), alpha, a, x);
+        }
+    }
+    /// All `m ≤ R` rows in one block, so that A is read once: each column is read as R
+    /// entries, the rows past `m` being the next column's first entries, whose sums are dropped.
+    /// The last columns, where that would run past A's end, take a plain loop.
+    #[inline(always)]
+    fn padded<const R: usize, const FMA: bool>(
+        y: &mut [f64],
+        alpha: f64,
+        a: &View<'_>,
+        x: &View<'_>,
+    ) {
+        let m = a.rows;
+        let mut acc = [0.0f64; R];
+        let full = if a.data.len() >= R {
+            ((a.data.len() - R) / a.col_stride + 1).min(a.cols)
+        } else {
+            0
+        };
+        for k in 0..full {
+            let xk = alpha * x.data[k * x.row_stride];
+            let start = k * a.col_stride;
+            let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
+            for i in 0..R {
+                acc[i] = if FMA {
+                    xk.mul_add(col[i], acc[i])
+                } else {
+                    acc[i] + xk * col[i]
+                };
+            }
+        }
+        for k in full..a.cols {
+            let xk = alpha * x.data[k * x.row_stride];
+            let col = &a.data[k * a.col_stride..k * a.col_stride + m];
+            for i in 0..m {
+                acc[i] = if FMA {
+                    xk.mul_add(col[i], acc[i])
+                } else {
+                    acc[i] + xk * col[i]
+                };
+            }
+        }
+        y[..m].copy_from_slice(&acc[..m]);
+    }
+    #[inline(always)]
+    fn run<const FMA: bool, const WIDE: bool>(
+        y: &mut [f64],
+        alpha: f64,
+        a: &View<'_>,
+        x: &View<'_>,
+    ) {
+        let m = a.rows;
+        if WIDE && m > 64 && m <= 128 && m % 8 != 0 {
+            // 32 vector registers hold up to 16 blocks of 8 sums (AVX-512).
+            match m.div_ceil(8) {
+                9 => return padded::<72, FMA>(y, alpha, a, x),
+                10 => return padded::<80, FMA>(y, alpha, a, x),
+                11 => return padded::<88, FMA>(y, alpha, a, x),
+                12 => return padded::<96, FMA>(y, alpha, a, x),
+                13 => return padded::<104, FMA>(y, alpha, a, x),
+                14 => return padded::<112, FMA>(y, alpha, a, x),
+                15 => return padded::<120, FMA>(y, alpha, a, x),
+                _ => return padded::<128, FMA>(y, alpha, a, x),
+            }
+        }
+        match m {
+            64.. => blocks::<64, FMA>(y, alpha, a, x),
+            32.. => blocks::<32, FMA>(y, alpha, a, x),
+            16.. => blocks::<16, FMA>(y, alpha, a, x),
+            8.. => blocks::<8, FMA>(y, alpha, a, x),
+            7 => block::<7, FMA>(y, 0, 0, alpha, a, x),
+            6 => block::<6, FMA>(y, 0, 0, alpha, a, x),
+            5 => block::<5, FMA>(y, 0, 0, alpha, a, x),
+            4 => block::<4, FMA>(y, 0, 0, alpha, a, x),
+            3 => block::<3, FMA>(y, 0, 0, alpha, a, x),
+            2 => block::<2, FMA>(y, 0, 0, alpha, a, x),
+            _ => block::<1, FMA>(y, 0, 0, alpha, a, x),
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    fn run_avx512(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+        run::<true, true>(y, alpha, a, x);
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn run_avx2(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+        run::<true, false>(y, alpha, a, x);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
+        unsafe { run_avx512(y, alpha, a, x) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+        unsafe { run_avx2(y, alpha, a, x) };
+        return;
+    }
+    run::<false, false>(y, alpha, a, x);
 }
 
 /// Widths up to this take [`gemm_few`].
