@@ -200,7 +200,7 @@ fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
         x: &View<'_>,
     ) {
         let m = a.rows;
-        if WIDE && m > 64 && m <= 128 && m % 8 != 0 {
+        if WIDE && m > 64 && m <= 128 && !m.is_multiple_of(8) {
             // 32 vector registers hold up to 16 blocks of 8 sums (AVX-512).
             match m.div_ceil(8) {
                 9 => return padded::<72, FMA>(y, alpha, a, x),
