@@ -406,7 +406,9 @@ def time_group(fns: dict[str, Callable[[], Any]], policy: TimingPolicy) -> dict[
     """Time several functions round-robin (one repeat of each in turn) and take medians.
 
     Every function must already be warm (called once). Interleaving keeps a burst of load from
-    other users of the machine from landing on one competitor only.
+    other users of the machine from landing on one competitor only; each repeat follows one
+    untimed call of the same function, so that it is not timed in another library's wake
+    (torch's OpenMP threads spin for a while after each call and take the cores meanwhile).
     """
     plan: dict[str, tuple[int, int]] = {}
     for name, fn in fns.items():
@@ -425,6 +427,9 @@ def time_group(fns: dict[str, Callable[[], Any]], policy: TimingPolicy) -> dict[
         for name, fn in fns.items():
             number, repeats = plan[name]
             if round_ < repeats:
+                # One untimed call first, so that the timed ones do not run in the wake of the
+                # previous library (its thread pool still spinning, caches full of its data).
+                fn()
                 samples[name].append(_time_calls(fn, number))
     return {
         name: Timing(statistics.median(samples[name]), plan[name][1], plan[name][0]) for name in fns
