@@ -4,7 +4,8 @@ Run: python benchmarks/bench_sample.py
 
 A 1-1 policy with no hidden layer shows the fixed cost of a call (the Python call, the array
 checks and, for `sample`, the access to the Generator's bit generator); the paper's nets add
-their forward pass on top. Medians of 7 repeats of 20,000 calls each.
+their forward pass on top. The last row is Humanoid's first layer alone, with the rate at
+which it reads its 278 KB of weights. Medians of 7 repeats of 20,000 calls each.
 """
 
 import statistics
@@ -36,6 +37,14 @@ def main() -> None:
         mode = median_us(lambda: policy.mode(obs))  # noqa: B023
         sample = median_us(lambda: policy.sample(obs, rng))  # noqa: B023
         print(f"| {name} | {mode:.2f} | {sample:.2f} |")
+    layer = hapg.GaussianMLPPolicy(348, 100, (), seed=0)
+    obs = rng.standard_normal(348)
+    mode = median_us(lambda: layer.mode(obs))
+    weight_bytes = 348 * 100 * 8
+    print(
+        f"\nHumanoid's first layer alone (348→100): mode {mode:.2f} µs, "
+        f"{weight_bytes / mode / 1e3:.0f} GB/s of weights"
+    )
 
 
 if __name__ == "__main__":
