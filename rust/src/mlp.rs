@@ -109,6 +109,13 @@ fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
 /// previous one, of which only the new rows are kept. Narrower outputs (below 8) take a block
 /// of their exact width. Each row's sum runs over the columns in order.
 fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
+    /// `acc += xk · col`, fused where the CPU has FMA.
+    #[inline(always)]
+    fn axpy<const FMA: bool>(acc: &mut [f64], xk: f64, col: &[f64]) {
+        for (s, c) in acc.iter_mut().zip(col) {
+            *s = if FMA { xk.mul_add(*c, *s) } else { *s + xk * c };
+        }
+    }
     #[inline(always)]
     fn block<const R: usize, const FMA: bool>(
         y: &mut [f64],
@@ -123,13 +130,7 @@ fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
             let xk = alpha * x.data[k * x.row_stride];
             let start = k * a.col_stride + r0;
             let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
-            for i in 0..R {
-                acc[i] = if FMA {
-                    xk.mul_add(col[i], acc[i])
-                } else {
-                    acc[i] + xk * col[i]
-                };
-            }
+            axpy::<FMA>(&mut acc, xk, col);
         }
         y[r0 + keep_from..r0 + R].copy_from_slice(&acc[keep_from..]);
     }
@@ -171,24 +172,12 @@ fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
             let xk = alpha * x.data[k * x.row_stride];
             let start = k * a.col_stride;
             let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
-            for i in 0..R {
-                acc[i] = if FMA {
-                    xk.mul_add(col[i], acc[i])
-                } else {
-                    acc[i] + xk * col[i]
-                };
-            }
+            axpy::<FMA>(&mut acc, xk, col);
         }
         for k in full..a.cols {
             let xk = alpha * x.data[k * x.row_stride];
             let col = &a.data[k * a.col_stride..k * a.col_stride + m];
-            for i in 0..m {
-                acc[i] = if FMA {
-                    xk.mul_add(col[i], acc[i])
-                } else {
-                    acc[i] + xk * col[i]
-                };
-            }
+            axpy::<FMA>(&mut acc[..m], xk, col);
         }
         y[..m].copy_from_slice(&acc[..m]);
     }
