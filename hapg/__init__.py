@@ -1,12 +1,29 @@
-"""hapg: Hessian Aided Policy Gradient (Shen et al., ICML 2019) with an exact Rust core."""
+"""hapg: Hessian Aided Policy Gradient (Shen et al., ICML 2019) with an exact Rust core.
 
+Train with ``hapg.HAPG("Walker2d-v5", preset="paper", seed=0).learn(3_000_000)`` or
+``hapg.REINFORCE(...)``; ``.save(path)`` and ``hapg.load(path)`` keep and restore a run.
+Importing hapg registers the paper's continuous cart-pole as ``hapg/ContinuousCartPole-v0``.
+"""
+
+from hapg import envs as envs  # registers hapg/ContinuousCartPole-v0 with Gymnasium
 from hapg._core import __version__, num_threads, set_num_threads
+from hapg.algos import HAPG, REINFORCE, TrainingError, load
+from hapg.batch import Batch
+from hapg.config import RunConfig
 from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
+from hapg.sampling import Sampler
 
 __all__ = [
+    "HAPG",
+    "REINFORCE",
+    "Batch",
     "CategoricalMLPPolicy",
     "GaussianMLPPolicy",
+    "RunConfig",
+    "Sampler",
+    "TrainingError",
     "__version__",
+    "load",
     "num_threads",
     "set_num_threads",
 ]

@@ -1,0 +1,383 @@
+"""What REINFORCE and HAPG share: the run loop, logging, checkpoints, save/load and evaluate.
+
+An algorithm subclass supplies one method, :meth:`Algorithm._iteration`, which samples its
+batch, estimates the gradient and steps θ; and the arrays of its own state. Everything else,
+including what a checkpoint holds and how a run resumes bit for bit, lives here.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.baselines import LinearFeatureBaseline
+from hapg.batch import Batch
+from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from hapg.config import RunConfig
+from hapg.estimators import Policy
+from hapg.logger import Logger
+from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
+from hapg.presets import make_config
+from hapg.returns import center_and_scale, discounted_returns
+from hapg.sampling import Sampler, describe_env, make_env
+
+Callback = Callable[["Algorithm"], bool | None]
+
+
+class TrainingError(RuntimeError):
+    """A run stopped because a number went bad; the message names the iteration and what."""
+
+
+class Algorithm:
+    """A policy-gradient method over hapg's sampler, policy and baseline.
+
+    ``env`` is a Table 1 task name ("CartPole", "Walker2d-v5", …) or any Gymnasium id with a
+    flat Box observation and a Box or Discrete action space. ``preset`` and ``settings`` pick
+    the :class:`~hapg.config.RunConfig` (see :func:`hapg.presets.make_config`). With
+    ``run_dir``, the run writes config.json, progress.csv, checkpoints and a learning-curve
+    PNG there.
+    """
+
+    name: ClassVar[str]
+
+    def __init__(
+        self,
+        env: str = "CartPole",
+        *,
+        preset: str | None = None,
+        seed: int = 0,
+        run_dir: str | Path | None = None,
+        verbose: int = 1,
+        progress_bar: bool = False,
+        **settings: Any,
+    ) -> None:
+        config = make_config(env, self.name, preset=preset, seed=seed, **settings)
+        self._setup(config, run_dir, verbose, progress_bar)
+
+    def _setup(
+        self, config: RunConfig, run_dir: str | Path | None, verbose: int, progress_bar: bool
+    ) -> None:
+        self.config = config
+        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.verbose = verbose
+        self.progress_bar = progress_bar
+        self.log_interval = 1  # iterations between printed tables (progress.csv gets every one)
+        probe = make_env(config.env, config.horizon)
+        self.env_info = describe_env(probe, config.horizon)
+        probe.close()
+        self.policy: Policy = self._make_policy()
+        self.baseline = LinearFeatureBaseline() if config.baseline == "linear" else None
+        self.num_timesteps = 0  # system probes so far
+        self.iteration = 0
+        self.elapsed_seconds = 0.0
+        self.sampler_calls: dict[int, int] = {}
+        self.logger: Logger | None = None
+        self._csv_rows = 0
+
+    def _make_policy(self) -> Policy:
+        info, c = self.env_info, self.config
+        # Built from the run seed alone: REINFORCE and HAPG with one seed start from one policy.
+        if info.discrete:
+            return CategoricalMLPPolicy(info.obs_dim, info.act_dim, c.hidden_sizes, seed=c.seed)
+        return GaussianMLPPolicy(info.obs_dim, info.act_dim, c.hidden_sizes, c.init_std, c.seed)
+
+    # -- what each algorithm supplies -------------------------------------------------------
+
+    def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
+        """Sample, estimate, step θ, record the algorithm's own log keys; return the batch."""
+        raise NotImplementedError
+
+    def _get_algo_state(self) -> dict[str, NDArray[Any]]:
+        raise NotImplementedError
+
+    def _set_algo_state(self, state: dict[str, NDArray[Any]]) -> None:
+        raise NotImplementedError
+
+    # -- shared pieces the algorithms call --------------------------------------------------
+
+    def _weights(
+        self, batch: Batch, center: bool
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(Ψ minus the baseline's prediction, then centred if asked; the raw Ψ targets)."""
+        returns = discounted_returns(batch, self.config.gamma, self.config.psi)  # type: ignore[arg-type]
+        self._check_finite("return", returns)
+        weights = returns if self.baseline is None else returns - self.baseline.predict(batch)
+        return (center_and_scale(weights) if center else weights), returns
+
+    def _check_finite(self, what: str, values: NDArray[np.float64]) -> None:
+        if not np.all(np.isfinite(values)):
+            raise TrainingError(f"iteration {self.iteration}: the {what} is not finite")
+
+    # -- the run loop -------------------------------------------------------------------
+
+    def learn(self, total_steps: int | None = None, callback: Callback | None = None) -> Algorithm:
+        """Train until the run has spent ``total_steps`` system probes in all.
+
+        The count includes probes of earlier ``learn`` calls and of a resumed run, so
+        ``hapg.load(run_dir).learn(total)`` finishes the run it continues. ``callback(self)``
+        runs after every iteration; returning False stops training. Defaults to the config's
+        budget. Ctrl-C, or a number going bad, saves a checkpoint of the last complete
+        iteration (when the run has a folder) before the exception propagates.
+        """
+        total = self.config.total_steps if total_steps is None else int(total_steps)
+        if total < 1:
+            raise ValueError(f"total_steps: expected a positive number of probes, got {total}")
+        if self.run_dir is not None:
+            self._prepare_run_dir()
+        logger = Logger(self.run_dir, self.verbose, keep_rows=self._csv_rows, write=self._print)
+        self.logger = logger
+        bar = self._make_progress_bar(total)
+        started = time.perf_counter() - self.elapsed_seconds
+        steps_at_start = self.num_timesteps
+        sampler = Sampler(
+            self.config.env,
+            self.policy,
+            horizon=self.config.horizon,
+            seed=self.config.seed,
+            workers=self.config.workers,
+        )
+        sampler.calls = dict(self.sampler_calls)
+        try:
+            while self.num_timesteps < total:
+                snapshot = self._get_state()
+                try:
+                    batch = self._iteration(sampler, logger)
+                except BaseException:
+                    self._set_state(snapshot)  # nothing of an unfinished iteration survives
+                    raise
+                self.iteration += 1
+                self.num_timesteps += batch.n_steps
+                self.sampler_calls = dict(sampler.calls)
+                self.elapsed_seconds = time.perf_counter() - started
+                self._record_common(logger, batch, steps_at_start)
+                logger.dump(self.num_timesteps, show=self.iteration % self.log_interval == 0)
+                self._csv_rows = logger.rows_written
+                if bar is not None:
+                    bar.update(batch.n_steps)
+                if self.run_dir is not None and self.iteration % self.config.checkpoint_every == 0:
+                    self.save(self.run_dir / CHECKPOINT_NAME)
+                if callback is not None and callback(self) is False:
+                    break
+        except (KeyboardInterrupt, TrainingError):
+            if self.run_dir is not None:
+                self.save(self.run_dir / CHECKPOINT_NAME)
+            raise
+        finally:
+            sampler.close()
+            if bar is not None:
+                bar.close()
+            logger.close()
+            if self.run_dir is not None and self._csv_rows:
+                from hapg.plots import plot_learning_curve
+
+                plot_learning_curve(
+                    self.run_dir / "progress.csv", self.run_dir / "learning_curve.png"
+                )
+        if self.run_dir is not None:
+            self.save(self.run_dir / CHECKPOINT_NAME)
+        return self
+
+    def _record_common(self, logger: Logger, batch: Batch, steps_at_start: int) -> None:
+        returns = batch.episode_returns()
+        logger.record("rollout/ep_rew_mean", float(returns.mean()))
+        logger.record("rollout/ep_len_mean", float(batch.lengths.mean()))
+        logger.record("time/iterations", self.iteration)
+        logger.record("time/system_probes", self.num_timesteps)
+        logger.record("time/time_elapsed", round(self.elapsed_seconds, 3))
+        fps = (self.num_timesteps - steps_at_start) / max(self.elapsed_seconds, 1e-9)
+        logger.record("time/fps", int(fps))
+
+    def _make_progress_bar(self, total: int) -> Any:
+        if not self.progress_bar:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(
+            total=total, initial=min(self.num_timesteps, total), unit="probe", dynamic_ncols=True
+        )
+
+    def _print(self, text: str) -> None:
+        if self.progress_bar:
+            from tqdm import tqdm
+
+            tqdm.write(text)
+        else:
+            print(text)
+
+    def _prepare_run_dir(self) -> None:
+        """Create the folder and write config.json once (an unwritable folder fails here)."""
+        assert self.run_dir is not None
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        config_path = self.run_dir / "config.json"
+        if not config_path.exists():
+            record = {"config": self.config.to_dict(), **run_metadata()}
+            config_path.write_text(json.dumps(record, indent=2) + "\n")
+
+    # -- state, save and load -----------------------------------------------------------
+
+    def _get_state(self) -> dict[str, Any]:
+        return {
+            "theta": self.policy.get_params(),
+            "baseline": {} if self.baseline is None else self.baseline.get_state(),
+            "algo": self._get_algo_state(),
+            "counters": (self.num_timesteps, self.iteration, dict(self.sampler_calls)),
+        }
+
+    def _set_state(self, state: dict[str, Any]) -> None:
+        self.policy.set_params(state["theta"])
+        if self.baseline is not None:
+            self.baseline.set_state(state["baseline"])
+        self._set_algo_state(state["algo"])
+        self.num_timesteps, self.iteration, calls = state["counters"]
+        self.sampler_calls = dict(calls)
+
+    def save(self, path: str | Path) -> None:
+        """Write everything needed to go on, atomically, to ``path`` (an .npz file)."""
+        state = self._get_state()
+        arrays = {"theta": state["theta"]}
+        arrays |= {f"baseline/{k}": v for k, v in state["baseline"].items()}
+        arrays |= {f"algo/{k}": v for k, v in state["algo"].items()}
+        meta = {
+            "algo": self.name,
+            "config": self.config.to_dict(),
+            "num_timesteps": self.num_timesteps,
+            "iteration": self.iteration,
+            "sampler_calls": {str(k): v for k, v in self.sampler_calls.items()},
+            "elapsed_seconds": self.elapsed_seconds,
+            "csv_rows": self._csv_rows,
+        }
+        save_checkpoint(Path(path), arrays, meta)
+
+    @classmethod
+    def _from_checkpoint(
+        cls, arrays: dict[str, NDArray[Any]], meta: dict[str, Any], run_dir: Path | None
+    ) -> Algorithm:
+        algo = cls.__new__(cls)
+        algo._setup(RunConfig.from_dict(meta["config"]), run_dir, verbose=1, progress_bar=False)
+        prefixed = {
+            p: {k[len(p) + 1 :]: v for k, v in arrays.items() if k.startswith(p + "/")}
+            for p in ("baseline", "algo")
+        }
+        calls = {int(k): int(v) for k, v in meta["sampler_calls"].items()}
+        counters = (int(meta["num_timesteps"]), int(meta["iteration"]), calls)
+        algo._set_state({"theta": arrays["theta"], **prefixed, "counters": counters})
+        algo.elapsed_seconds = float(meta["elapsed_seconds"])
+        algo._csv_rows = int(meta["csv_rows"])
+        return algo
+
+    # -- evaluation ---------------------------------------------------------------------
+
+    def evaluate(
+        self,
+        episodes: int = 10,
+        *,
+        deterministic: bool = True,
+        seed: int = 0,
+        video_folder: str | Path | None = None,
+    ) -> tuple[float, float]:
+        """Mean and standard deviation of the undiscounted return over ``episodes`` episodes.
+
+        Runs in this process on a fresh env seeded with ``seed``; ``deterministic`` acts with
+        the policy's mode, otherwise samples. ``video_folder`` records the episodes (needs
+        MuJoCo rendering and moviepy).
+        """
+        if episodes < 1:
+            raise ValueError(f"episodes: expected 1 or more, got {episodes}")
+        env = make_env(self.config.env, self.config.horizon)
+        if video_folder is not None:
+            env = _video_env(self.config, Path(video_folder))
+        rng = np.random.default_rng(seed)
+        space = env.action_space
+        low = getattr(space, "low", None)
+        high = getattr(space, "high", None)
+        totals = []
+        try:
+            for episode in range(episodes):
+                obs, _ = env.reset(seed=seed if episode == 0 else None)
+                total = 0.0
+                for _ in range(self.config.horizon):
+                    obs = np.asarray(obs, dtype=np.float64)
+                    action = (
+                        self.policy.mode(obs) if deterministic else self.policy.sample(obs, rng)
+                    )
+                    if low is not None:
+                        action = np.clip(action, low, high)
+                    obs, reward, terminated, truncated, _ = env.step(action)
+                    total += float(reward)
+                    if terminated or truncated:
+                        break
+                totals.append(total)
+        finally:
+            env.close()
+        return float(np.mean(totals)), float(np.std(totals))
+
+
+def _video_env(config: RunConfig, folder: Path) -> Any:
+    import gymnasium as gym
+
+    try:
+        import moviepy  # noqa: F401
+    except ImportError:
+        raise RuntimeError("video: recording needs moviepy (pip install moviepy)") from None
+    try:
+        env = gym.make(config.env, max_episode_steps=config.horizon, render_mode="rgb_array")
+    except Exception as e:
+        raise RuntimeError(f"video: {config.env} cannot render here ({e})") from None
+    return gym.wrappers.RecordVideo(env, str(folder), episode_trigger=lambda _: True)
+
+
+def run_metadata() -> dict[str, Any]:
+    """The git commit and package versions, for config.json (garage's metadata.json)."""
+    import gymnasium
+    import mujoco
+
+    import hapg
+
+    commit = None
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(hapg.__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        commit = out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {
+        "git_commit": commit,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": sys.argv,
+        "versions": {
+            "hapg": hapg.__version__,
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "gymnasium": gymnasium.__version__,
+            "mujoco": mujoco.__version__,
+        },
+    }
+
+
+def load(path: str | Path, *, run_dir: str | Path | None = None) -> Algorithm:
+    """Load a saved algorithm: a checkpoint file, or a run folder (whose run it then continues)."""
+    from hapg.algos import ALGORITHMS
+
+    path = Path(path)
+    arrays, meta = load_checkpoint(path)
+    if run_dir is None and path.is_dir():
+        run_dir = path
+    cls = ALGORITHMS.get(meta.get("algo", ""))
+    if cls is None:
+        raise ValueError(f"{path}: unknown algorithm {meta.get('algo')!r}")
+    return cls._from_checkpoint(arrays, meta, None if run_dir is None else Path(run_dir))

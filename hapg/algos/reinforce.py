@@ -1,0 +1,61 @@
+"""REINFORCE as the paper ran it: garage's VPG (design.md §2)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.algos.base import Algorithm
+from hapg.batch import Batch
+from hapg.estimators import policy_gradient
+from hapg.logger import Logger
+from hapg.optimizers import SGD, Adam
+from hapg.sampling import Sampler
+
+
+class REINFORCE(Algorithm):
+    """Each iteration: sample ``batch_size`` probes at θ_t, take one optimizer step along the
+    mean over trajectories of g(θ_t; τ) = Σ_h Ψ_h ∇ℓ_h (eq. 6).
+
+    Choices where the paper is silent, and why:
+
+    * The gradient is the mean over *trajectories*, as eq. (6) has it; garage's loss averages
+      over steps instead. Under Adam (the default) the scale does not matter.
+    * Ψ is centred and scaled over the batch by default (garage's ``center_adv``), dividing by
+      the standard deviation.
+    * The linear baseline is fitted after it is used, so each batch is weighed by the
+      previous batch's fit (garage's order).
+    """
+
+    name = "reinforce"
+
+    def _setup(self, *args: Any) -> None:
+        super()._setup(*args)
+        c = self.config
+        self.optimizer: Adam | SGD = (
+            Adam(c.lr, self.policy.num_params) if c.optimizer == "adam" else SGD(c.lr)
+        )
+
+    def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
+        theta = self.policy.get_params()
+        batch = sampler.sample(self.config.batch_size, theta)
+        weights, returns = self._weights(batch, center=self.config.center_adv)
+        gradient = policy_gradient(self.policy, batch, weights)
+        self._check_finite("gradient estimate", gradient)
+        step = self.optimizer.step(gradient)
+        self._check_finite("parameter vector θ", theta + step)
+        self.policy.set_params(theta + step)
+        if self.baseline is not None:
+            self.baseline.fit(batch, returns)
+        logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
+        logger.record("train/step_length", float(np.linalg.norm(step)))
+        logger.record("train/learning_rate", self.config.lr)
+        return batch
+
+    def _get_algo_state(self) -> dict[str, NDArray[Any]]:
+        return self.optimizer.get_state()
+
+    def _set_algo_state(self, state: dict[str, NDArray[Any]]) -> None:
+        self.optimizer.set_state(state)

@@ -1,0 +1,58 @@
+"""garage's linear feature baseline (design.md §2).
+
+Features of step h with observation o: φ = [c, c², t, t², t³, 1] with c = clip(o, −10, 10) and
+t = h / 100. The weights are a ridge fit w = lstsq(ΦᵀΦ + λI, Φᵀy) to the Ψ targets, with λ =
+1e-5 multiplied by 10 until the fit is finite. Predictions are zero until the first fit. The
+algorithms fit it *after* using it on a batch, so each batch is weighed by a baseline fitted on
+earlier data, which keeps the estimators unbiased.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.batch import Batch
+
+
+def linear_features(obs: NDArray[np.float64], step_index: NDArray[np.int64]) -> NDArray[np.float64]:
+    """φ for each row: shape (N, 2·obs_dim + 4)."""
+    clipped = np.clip(obs, -10.0, 10.0)
+    t = (step_index.astype(np.float64) / 100.0)[:, None]
+    return np.concatenate([clipped, clipped**2, t, t**2, t**3, np.ones_like(t)], axis=1)
+
+
+class LinearFeatureBaseline:
+    """b(s_h) = φ(s_h, h)·w, refitted on each batch after it is used."""
+
+    def __init__(self, reg_coeff: float = 1e-5) -> None:
+        self.reg_coeff = reg_coeff
+        self.weights: NDArray[np.float64] | None = None
+
+    def predict(self, batch: Batch) -> NDArray[np.float64]:
+        """b for every step of ``batch``, shape (N,); zeros before the first fit."""
+        if self.weights is None:
+            return np.zeros(batch.n_steps)
+        return linear_features(batch.obs, batch.step_index) @ self.weights
+
+    def fit(self, batch: Batch, targets: NDArray[np.float64]) -> None:
+        """Ridge-fit the weights to ``targets`` (one per step of ``batch``)."""
+        features = linear_features(batch.obs, batch.step_index)
+        gram = features.T @ features
+        rhs = features.T @ targets
+        reg = self.reg_coeff
+        for _ in range(5):
+            weights = np.linalg.lstsq(gram + reg * np.eye(len(gram)), rhs, rcond=None)[0]
+            if np.all(np.isfinite(weights)):
+                self.weights = weights
+                return
+            reg *= 10.0
+        # garage keeps its previous fit when every regularisation fails; so does hapg.
+
+    def get_state(self) -> dict[str, NDArray[np.float64]]:
+        """The fitted weights, for a checkpoint (empty before the first fit)."""
+        return {} if self.weights is None else {"weights": self.weights.copy()}
+
+    def set_state(self, state: dict[str, NDArray[np.float64]]) -> None:
+        """Restore what :meth:`get_state` returned."""
+        self.weights = None if "weights" not in state else np.asarray(state["weights"])

@@ -1,0 +1,95 @@
+"""The flat batch of complete trajectories that the sampler returns and the estimators read.
+
+Trajectories are stored back to back, as garage's EpisodeBatch stores them (design.md §1):
+
+================ ====================================== ==========================================
+field            shape                                  meaning
+================ ====================================== ==========================================
+``obs``          ``(N, obs_dim)`` float64               s_h, one row per env step
+``actions``      ``(N, act_dim)`` float64 / ``(N,)``     a_h as sampled (Gaussian actions are kept
+                 int64                                  unclipped: their log-prob is what counts)
+``rewards``      ``(N,)`` float64                       r_h returned by ``env.step``
+``lengths``      ``(n,)`` int64, sum N                  steps of each trajectory
+``terminated``   ``(n,)`` bool                          ended by ``terminated`` (else: horizon)
+``alphas``       ``(n,)`` float64 or ``None``           the interpolation point a_j of each
+                                                        trajectory, when it ran at θ + a_j v
+================ ====================================== ==========================================
+
+Every step in a batch is a system probe: N is what the batch cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Complete trajectories stored flat; see the module docstring for the fields."""
+
+    obs: NDArray[np.float64]
+    actions: NDArray[np.float64] | NDArray[np.int64]
+    rewards: NDArray[np.float64]
+    lengths: NDArray[np.int64]
+    terminated: NDArray[np.bool_]
+    alphas: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        n_steps = int(self.lengths.sum())
+        for name in ("obs", "actions", "rewards"):
+            if len(getattr(self, name)) != n_steps:
+                raise ValueError(
+                    f"{name}: expected {n_steps} rows (the sum of lengths), "
+                    f"got {len(getattr(self, name))}"
+                )
+        if len(self.terminated) != len(self.lengths):
+            raise ValueError("terminated: expected one flag per trajectory")
+        if self.alphas is not None and len(self.alphas) != len(self.lengths):
+            raise ValueError("alphas: expected one interpolation point per trajectory")
+
+    @property
+    def n_steps(self) -> int:
+        """N, the number of env steps (system probes) in the batch."""
+        return len(self.rewards)
+
+    @property
+    def n_trajectories(self) -> int:
+        """The number of trajectories."""
+        return len(self.lengths)
+
+    @property
+    def starts(self) -> NDArray[np.int64]:
+        """Row index where each trajectory starts, shape (n,)."""
+        return np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+
+    @property
+    def step_index(self) -> NDArray[np.int64]:
+        """The 0-based step h of every row within its trajectory, shape (N,)."""
+        return np.arange(self.n_steps, dtype=np.int64) - np.repeat(self.starts, self.lengths)
+
+    def episode_returns(self) -> NDArray[np.float64]:
+        """Undiscounted return Σ_h r_h of each trajectory, shape (n,)."""
+        return np.add.reduceat(self.rewards, self.starts) if self.n_steps else np.zeros(0)
+
+    def trajectory(self, j: int) -> slice:
+        """Rows of trajectory ``j``."""
+        start = int(self.starts[j])
+        return slice(start, start + int(self.lengths[j]))
+
+    @staticmethod
+    def concatenate(batches: list[Batch]) -> Batch:
+        """One batch holding the trajectories of ``batches`` in order."""
+        alphas = None
+        if all(b.alphas is not None for b in batches):
+            alphas = np.concatenate([b.alphas for b in batches])  # type: ignore[misc]
+        return Batch(
+            obs=np.concatenate([b.obs for b in batches]),
+            actions=np.concatenate([b.actions for b in batches]),
+            rewards=np.concatenate([b.rewards for b in batches]),
+            lengths=np.concatenate([b.lengths for b in batches]),
+            terminated=np.concatenate([b.terminated for b in batches]),
+            alphas=alphas,
+        )

@@ -1,0 +1,200 @@
+"""The ``hapg`` command: ``hapg train`` and ``hapg evaluate``.
+
+Anything a user typed that cannot work ends in a one-line ``hapg: error: …`` and exit code 1
+(argparse's own usage errors exit with 2); Ctrl-C saves a checkpoint and exits with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+DEFAULT_ENV = "CartPole"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hapg", description="Train and evaluate HAPG and REINFORCE policies."
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    train = commands.add_parser(
+        "train",
+        help="train a policy (default: HAPG on the continuous cart-pole)",
+        description="Train a policy. With no flags: HAPG on the continuous cart-pole, "
+        "Table 1's settings, into runs/CartPole-hapg-seed0.",
+    )
+    train.add_argument("--env", help=f"Table 1 task or Gymnasium id (default {DEFAULT_ENV})")
+    train.add_argument("--algo", choices=("hapg", "reinforce"), help="default hapg")
+    train.add_argument(
+        "--preset",
+        choices=("paper", "default"),
+        help="paper: Table 1's settings (the default for its six tasks); default: generic ones",
+    )
+    train.add_argument("--seed", type=int, help="run seed (default 0)")
+    train.add_argument("--total-steps", type=int, help="budget in system probes")
+    train.add_argument("--workers", type=int, help="sampler worker processes (default 2)")
+    train.add_argument("--out", type=Path, help="run folder (default runs/ENV-ALGO-seedSEED)")
+    train.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
+    train.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other RunConfig setting, e.g. --set lr=0.02 --set m=1000",
+    )
+    train.add_argument(
+        "--log-interval", type=int, default=10, help="print a table every N iterations (10)"
+    )
+    train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    evaluate = commands.add_parser("evaluate", help="run a trained policy and report its return")
+    evaluate.add_argument("run_dir", type=Path, help="a run folder, or a checkpoint file")
+    evaluate.add_argument("--episodes", type=int, default=10, help="episodes to run (10)")
+    evaluate.add_argument("--stochastic", action="store_true", help="sample instead of the mode")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the evaluation env (0)")
+    evaluate.add_argument(
+        "--video", action="store_true", help="record each episode to RUN_DIR/videos (needs moviepy)"
+    )
+    return parser
+
+
+def _parse_settings(pairs: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings to RunConfig overrides, each converted to its field's type."""
+    from hapg.config import RunConfig
+
+    types = {f.name: f.type for f in dataclasses.fields(RunConfig)}
+    settings: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        if key in ("env", "algo", "seed"):
+            raise ValueError(f"--set {key}: use --{key} instead")
+        if key not in types:
+            raise ValueError(f"--set {key}: unknown setting; known: {', '.join(sorted(types))}")
+        kind = str(types[key])
+        try:
+            if kind == "int":
+                settings[key] = int(value)
+            elif kind == "float":
+                settings[key] = float(value)
+            elif kind == "bool":
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                settings[key] = value.lower() in ("true", "1")
+            elif kind.startswith("tuple"):
+                settings[key] = tuple(int(h) for h in value.split(",") if h)
+            else:
+                settings[key] = value
+        except ValueError:
+            raise ValueError(f"--set {key}={value!r}: expected a value of type {kind}") from None
+    return settings
+
+
+def _train(args: argparse.Namespace) -> int:
+    import hapg
+    from hapg.checkpoint import CHECKPOINT_NAME
+    from hapg.presets import task_name
+
+    if args.resume is not None:
+        given = [
+            flag
+            for flag, value in (
+                ("--env", args.env),
+                ("--algo", args.algo),
+                ("--preset", args.preset),
+                ("--seed", args.seed),
+                ("--workers", args.workers),
+                ("--out", args.out),
+            )
+            if value is not None
+        ]
+        if given or args.set:
+            raise ValueError(
+                f"--resume continues a run with its own settings; drop {', '.join(given + ['--set'] * bool(args.set))}"
+            )
+        algo = hapg.load(args.resume)
+        run_dir = args.resume
+        total = args.total_steps or algo.config.total_steps
+    else:
+        env = args.env or DEFAULT_ENV
+        algo_name = args.algo or "hapg"
+        seed = 0 if args.seed is None else args.seed
+        settings = _parse_settings(args.set)
+        if args.total_steps is not None:
+            settings["total_steps"] = args.total_steps
+        if args.workers is not None:
+            settings["workers"] = args.workers
+        label = (task_name(env) or env).replace("/", "_")
+        run_dir = args.out or Path("runs") / f"{label}-{algo_name}-seed{seed}"
+        if (run_dir / CHECKPOINT_NAME).exists():
+            raise ValueError(
+                f"{run_dir} already holds a run; continue it with --resume {run_dir}, "
+                "or pick another --out"
+            )
+        cls = hapg.HAPG if algo_name == "hapg" else hapg.REINFORCE
+        algo = cls(env, preset=args.preset, seed=seed, run_dir=run_dir, **settings)
+        total = algo.config.total_steps
+    algo.progress_bar = not args.no_progress
+    algo.log_interval = max(1, args.log_interval)
+    print(
+        f"hapg: training {algo.name} on {algo.config.env}, seed {algo.config.seed}, into {run_dir}"
+    )
+    try:
+        algo.learn(total)
+    except KeyboardInterrupt:
+        print(
+            f"\nhapg: interrupted after iteration {algo.iteration}; checkpoint saved. "
+            f"Continue with: hapg train --resume {run_dir}",
+            file=sys.stderr,
+        )
+        return 130
+    mean, std = algo.evaluate(episodes=5)
+    print(
+        f"hapg: done after {algo.num_timesteps} system probes; deterministic return "
+        f"{mean:.1f} ± {std:.1f} over 5 episodes; curve in {run_dir / 'learning_curve.png'}"
+    )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco is imported
+    import hapg
+
+    algo = hapg.load(args.run_dir)
+    folder = None
+    if args.video:
+        base = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent
+        folder = base / "videos"
+    mean, std = algo.evaluate(
+        args.episodes, deterministic=not args.stochastic, seed=args.seed, video_folder=folder
+    )
+    print(f"mean return {mean:.2f} ± {std:.2f} over {args.episodes} episodes")
+    if folder is not None:
+        print(f"videos in {folder}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``hapg`` command; returns the exit code."""
+    args = _parser().parse_args(argv)
+    from hapg.algos import TrainingError
+    from hapg.sampling import WorkerError
+
+    try:
+        return _train(args) if args.command == "train" else _evaluate(args)
+    except (ValueError, OSError, TrainingError, WorkerError, RuntimeError) as e:
+        lines = str(e).strip().splitlines() or [type(e).__name__]
+        # A worker's traceback is for developers; the user gets its first and last lines.
+        message = lines[0] if len(lines) == 1 else f"{lines[0]} {lines[-1].strip()}"
+        print(f"hapg: error: {message}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""The two estimators of the paper, over a :class:`~hapg.batch.Batch`.
+
+Both algorithms call these, and the exactness tests call the same functions.
+
+* :func:`policy_gradient`: eq. (6), the mean over trajectories of g(θ; τ) = Σ_h Ψ_h ∇ℓ_h.
+* :func:`hapg_correction`: eq. (15), the mean over trajectories τ_j, each sampled at
+  θ(a_j) = θ_{t−1} + a_j v, of Δ(θ(a_j); τ_j, v) = (∇log p(τ_j)·v) g(θ(a_j); τ_j) + ∇²Φ v.
+  Its expectation over a_j ~ U[0, 1] and τ_j is ∇J(θ_t) − ∇J(θ_{t−1}) (eq. 13).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.batch import Batch
+from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
+
+Policy = GaussianMLPPolicy | CategoricalMLPPolicy
+
+
+def policy_gradient(
+    policy: Policy, batch: Batch, weights: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(1/n) Σ_τ Σ_{h∈τ} Ψ_h ∇ℓ_h at the policy's current θ, eq. (6); ``weights`` is Ψ."""
+    return policy.grad(batch.obs, batch.actions, weights) / batch.n_trajectories
+
+
+def hapg_correction(
+    policy: Policy,
+    batch: Batch,
+    weights: NDArray[np.float64],
+    theta_prev: NDArray[np.float64],
+    direction: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(1/n) Σ_j Δ(θ_prev + a_j v; τ_j, v), eq. (15), with v = ``direction``.
+
+    Trajectory j is evaluated at its own θ(a_j), the point it was sampled at
+    (``batch.alphas[j]``), so each (a_j, τ_j) is one of the paper's tuples. The policy's θ is
+    restored before returning.
+    """
+    if batch.alphas is None:
+        raise ValueError("batch: the HAPG correction needs each trajectory's alpha")
+    theta_now = policy.get_params()
+    total = np.zeros(policy.num_params)
+    try:
+        for j, alpha in enumerate(batch.alphas.tolist()):
+            rows = batch.trajectory(j)
+            policy.set_params(theta_prev + alpha * direction)
+            _, delta = policy.hapg_terms(
+                batch.obs[rows],
+                batch.actions[rows],
+                weights[rows],
+                batch.lengths[j : j + 1],
+                direction,
+            )
+            total += delta
+    finally:
+        policy.set_params(theta_now)
+    return total / batch.n_trajectories

@@ -1,0 +1,126 @@
+"""A small logger with stable-baselines3's namespaced keys, written to stdout, CSV and TensorBoard.
+
+Keys are recorded for one iteration, then :meth:`Logger.dump` writes them all at once. There is
+no global state: each run owns its logger.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+from typing import Any, TextIO
+
+
+class Logger:
+    """Fans each iteration's values out to the enabled outputs.
+
+    ``folder``: where progress.csv (and TensorBoard events, when a writer is installed) go;
+    None logs to stdout only. ``verbose``: 1 prints a table per iteration, 0 prints nothing.
+    ``keep_rows``: on resume, the number of progress.csv rows to keep (later rows belonged to
+    iterations that the checkpoint does not include, and will be written again).
+    """
+
+    def __init__(
+        self,
+        folder: Path | None,
+        verbose: int = 1,
+        keep_rows: int | None = None,
+        write: Any = None,
+    ) -> None:
+        self.verbose = verbose
+        self.values: dict[str, Any] = {}
+        self.rows_written = 0
+        self._write = write or (lambda text: print(text, file=sys.stdout))
+        self._csv_file: TextIO | None = None
+        self._csv: csv.DictWriter[str] | None = None
+        self._csv_keys: list[str] | None = None
+        self._tensorboard: Any = None
+        if folder is None:
+            return
+        path = folder / "progress.csv"
+        if keep_rows is not None and path.exists():
+            lines = path.read_text().splitlines(keepends=True)
+            path.write_text("".join(lines[: keep_rows + 1]))  # header + kept rows
+            self.rows_written = max(0, min(keep_rows, len(lines) - 1))
+            if self.rows_written:
+                self._csv_keys = lines[0].rstrip("\n").split(",")
+        self._csv_file = path.open("a", newline="")
+        self._tensorboard = _tensorboard_writer(folder)
+
+    def record(self, key: str, value: Any) -> None:
+        """Set ``key`` for the current iteration."""
+        self.values[key] = value
+
+    def dump(self, step: int, show: bool = True) -> None:
+        """Write the current iteration's values everywhere (the table only if ``show``), then
+        clear them."""
+        if self.verbose and show:
+            self._write(format_table(self.values))
+        if self._csv_file is not None:
+            if self._csv is None:
+                if self._csv_keys is None:
+                    self._csv_keys = list(self.values)
+                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
+                    self._csv.writeheader()
+                else:
+                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
+            self._csv.writerow({k: self.values.get(k, "") for k in self._csv_keys or []})
+            self._csv_file.flush()
+            self.rows_written += 1
+        if self._tensorboard is not None:
+            for key, value in self.values.items():
+                if isinstance(value, (int, float)):
+                    self._tensorboard.add_scalar(key, value, step)
+            self._tensorboard.flush()
+        self.values = {}
+
+    def close(self) -> None:
+        """Close the files."""
+        if self._csv_file is not None:
+            self._csv_file.close()
+            self._csv_file = None
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+            self._tensorboard = None
+
+
+def format_table(values: dict[str, Any]) -> str:
+    """stable-baselines3's table: keys grouped by namespace, values right of a bar."""
+    rows: list[tuple[str, str]] = []
+    last_group = None
+    for key in sorted(values, key=lambda k: (k.split("/")[0], k)):
+        group, _, name = key.partition("/")
+        if group != last_group:
+            rows.append((f"{group}/", ""))
+            last_group = group
+        rows.append((f"   {name}", _format_value(values[key])))
+    key_width = max(len(k) for k, _ in rows)
+    value_width = max(len(v) for _, v in rows)
+    line = "-" * (key_width + value_width + 7)
+    body = [f"| {k:<{key_width}} | {v:<{value_width}} |" for k, v in rows]
+    return "\n".join([line, *body, line])
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:<8.3g}"
+    return str(value)
+
+
+def _tensorboard_writer(folder: Path) -> Any:
+    """A SummaryWriter if tensorboardX, or TensorBoard with PyTorch, is installed; else None."""
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboardX") is None and (
+        importlib.util.find_spec("tensorboard") is None or importlib.util.find_spec("torch") is None
+    ):
+        return None  # checked first, so that no run pays for importing torch in vain
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            return None
+    return SummaryWriter(log_dir=str(folder / "tensorboard"))

@@ -1,0 +1,127 @@
+"""The paper's six tasks (Table 1, design.md §3) as named presets, and defaults for other envs.
+
+Each preset carries both algorithms' settings. Both algorithms build their initial policy from
+the run seed alone, so for a given seed they start from the same random policy, as the paper's
+runs did.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+from hapg.config import RunConfig
+from hapg.envs import CONTINUOUS_CARTPOLE_ID
+
+
+@dataclass(frozen=True)
+class TaskPreset:
+    """One column of Table 1."""
+
+    env_id: str
+    horizon: int
+    baseline: str
+    total_steps: int
+    hidden_sizes: tuple[int, ...]
+    reinforce_lr: float
+    reinforce_batch: int
+    hapg_lr: float
+    hapg_m0: int
+    hapg_m: int
+    hapg_p: int
+
+
+TABLE_1: dict[str, TaskPreset] = {
+    "CartPole": TaskPreset(CONTINUOUS_CARTPOLE_ID, 100, "none", 500_000, (8,), 0.05, 5000, 0.05, 1000, 100, 10),
+    "Swimmer-v5": TaskPreset("Swimmer-v5", 500, "linear", 1_000_000, (32, 32), 0.001, 5000, 0.01, 10000, 500, 20),
+    "Reacher-v5": TaskPreset("Reacher-v5", 500, "linear", 1_000_000, (32, 32), 0.01, 5000, 0.05, 5000, 500, 10),
+    "Walker2d-v5": TaskPreset("Walker2d-v5", 500, "linear", 3_000_000, (64, 64), 0.001, 5000, 0.01, 5000, 500, 10),
+    "Humanoid-v5": TaskPreset("Humanoid-v5", 500, "linear", 3_000_000, (100, 50, 25), 0.005, 5000, 0.01, 5000, 500, 10),
+    "HumanoidStandup-v5": TaskPreset("HumanoidStandup-v5", 500, "linear", 3_000_000, (100, 50, 25), 0.005, 5000, 0.01, 5000, 500, 10),
+}  # fmt: skip
+
+PRESETS = ("paper", "default")
+
+
+def resolve_env(env: str) -> str:
+    """A preset task name ("CartPole") to its env id; other ids pass through."""
+    return TABLE_1[env].env_id if env in TABLE_1 else env
+
+
+def task_name(env: str) -> str | None:
+    """The Table 1 task an env name or id refers to, if any."""
+    for name, task in TABLE_1.items():
+        if env in (name, task.env_id):
+            return name
+    return None
+
+
+def make_config(
+    env: str,
+    algo: str,
+    *,
+    preset: str | None = None,
+    seed: int = 0,
+    horizon: int | None = None,
+    **overrides: Any,
+) -> RunConfig:
+    """The settings of a run.
+
+    ``preset="paper"`` takes Table 1's column for ``env`` (an error for other envs);
+    ``"default"`` takes RunConfig's defaults with the env's own time limit as horizon. Without
+    a preset, a Table 1 task gets "paper" and any other env "default". ``overrides`` are
+    RunConfig fields and win over the preset.
+    """
+    task = task_name(env)
+    if preset is None:
+        preset = "paper" if task is not None else "default"
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
+    if algo not in ("hapg", "reinforce"):
+        raise ValueError(f"algo: expected 'hapg' or 'reinforce', got {algo!r}")
+    config = RunConfig(env=resolve_env(env), algo=algo, seed=seed)  # type: ignore[arg-type]
+    if preset == "paper":
+        if task is None:
+            raise ValueError(
+                f"preset: 'paper' exists only for Table 1's tasks {sorted(TABLE_1)}, not {env!r}"
+            )
+        t = TABLE_1[task]
+        config = replace(
+            config,
+            horizon=t.horizon,
+            baseline=t.baseline,  # type: ignore[arg-type]
+            total_steps=t.total_steps,
+            hidden_sizes=t.hidden_sizes,
+            lr=t.reinforce_lr if algo == "reinforce" else t.hapg_lr,
+            batch_size=t.reinforce_batch,
+            m0=t.hapg_m0,
+            m=t.hapg_m,
+            epoch_length=t.hapg_p,
+        )
+    elif horizon is None:
+        horizon = _env_time_limit(config.env)
+        if horizon is None:
+            raise ValueError(f"horizon: {config.env!r} has no time limit; pass a horizon")
+    if horizon is not None:
+        config = replace(config, horizon=horizon)
+    if algo == "hapg":
+        config = replace(config, center_adv=False)  # design.md §2: it would rescale Δ_t vs g_{t−1}
+    unknown = sorted(set(overrides) - set(config.to_dict()))
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}")
+    config = replace(config, **overrides)
+    config.validate()
+    return config
+
+
+def _env_time_limit(env_id: str) -> int | None:
+    """The registered time limit of ``env_id`` (None if it has none)."""
+    import gymnasium as gym
+
+    from hapg.sampling import EnvError
+
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error as e:
+        raise EnvError(f"env: cannot make {env_id!r}: {e}") from None
+    return spec.max_episode_steps

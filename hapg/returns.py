@@ -1,0 +1,57 @@
+"""Ψ_h, the per-step weights of the policy-gradient estimators (design.md §2).
+
+Two conventions, named for what they sum:
+
+* ``"from_start"``: Ψ_h = Σ_{i≥h} γ^i r_i, discounted from the start of the episode. This is
+  the paper's choice (eq. 6 and 31): with it, g(θ; τ) is an unbiased estimate of ∇J(θ) for
+  J(θ) = E[Σ_h γ^h r_h], and the HAPG correction is unbiased for the gradient difference.
+* ``"reward_to_go"``: Ψ_h = Σ_{i≥h} γ^{i−h} r_i, discounted from step h, as garage computes it
+  (the library the paper's experiments ran on). For γ < 1 it is *not* the gradient of any
+  objective (Nota & Thomas, AAMAS 2020); for γ = 1 the two coincide.
+
+A baseline b(s_h) is subtracted in either case (eq. 31). Any b that does not depend on the
+action at step h or later keeps both estimators' expectations unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.batch import Batch
+
+PsiKind = Literal["from_start", "reward_to_go"]
+PSI_KINDS: tuple[PsiKind, ...] = ("from_start", "reward_to_go")
+
+
+def discounted_returns(batch: Batch, gamma: float, kind: PsiKind) -> NDArray[np.float64]:
+    """Ψ_h for every step of ``batch`` (no baseline), shape (N,).
+
+    Computed by the backward recursion G_h = r_h + γ G_{h+1} within each trajectory, which
+    avoids dividing by γ^h; ``"from_start"`` then multiplies G_h by γ^h.
+    """
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma: expected a discount in [0, 1], got {gamma!r}")
+    if kind not in PSI_KINDS:
+        raise ValueError(f"psi: expected one of {PSI_KINDS}, got {kind!r}")
+    to_go = np.empty(batch.n_steps)
+    rewards = batch.rewards
+    for start, length in zip(batch.starts.tolist(), batch.lengths.tolist(), strict=True):
+        running = 0.0
+        for h in range(start + length - 1, start - 1, -1):
+            running = rewards[h] + gamma * running
+            to_go[h] = running
+    if kind == "reward_to_go":
+        return to_go
+    return to_go * np.power(gamma, batch.step_index.astype(np.float64))
+
+
+def center_and_scale(psi: NDArray[np.float64], eps: float = 1e-8) -> NDArray[np.float64]:
+    """(Ψ − mean) / (std + eps) over the batch, garage's ``center_adv``.
+
+    Divides by the standard deviation, not the variance (a defect of one garage version,
+    design.md §4).
+    """
+    return (psi - psi.mean()) / (psi.std() + eps)

@@ -1,0 +1,323 @@
+"""Run trajectories with a Rust-core policy on Gymnasium envs, in worker processes.
+
+Each worker owns one env and one copy of the policy. Per call, only θ (and, for HAPG's inner
+batches, a direction v) goes out, and one flat :class:`~hapg.batch.Batch` comes back.
+
+Counting (design.md §2). Every ``env.step`` is a system probe, and a batch is made of complete
+trajectories: a worker starts episodes until its share of the probe budget is reached, then
+finishes the one in flight. A trajectory ends at ``terminated``, at ``truncated``, or at the
+horizon H, and is never bootstrapped.
+
+Seeding. Call k of stream s gives worker w the random streams of
+``SeedSequence(seed, spawn_key=(s, k, w))``: one seeds the env's first reset of the call, one
+the action space, one the policy's noise and one the interpolation points. A batch is therefore
+a function of (seed, stream, k, worker count, θ, v) alone, bit for bit, and a checkpoint only
+has to hold the call counters.
+
+Actions. Gaussian actions are clipped to the action space's bounds when the env is stepped; the
+batch keeps the unclipped sample, whose log-prob is the one the estimators need (as garage does).
+
+Worker processes start with ``forkserver`` where it exists, else ``spawn`` (a ``fork`` after the
+Rust thread pool exists can deadlock). As with any such pool, a script that creates a sampler
+with workers must guard its entry point with ``if __name__ == "__main__":``. Each worker's Rust
+thread pool is sized to one thread.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from hapg.batch import Batch
+from hapg.estimators import Policy
+
+EnvSource = str | Callable[[], gym.Env]
+
+
+class EnvError(ValueError):
+    """An env that hapg cannot train on (unknown id, unsupported spaces, no horizon)."""
+
+
+def make_env(env: EnvSource, horizon: int | None = None) -> gym.Env:
+    """Build an env from a registered id (with its time limit set to ``horizon``) or a factory."""
+    if isinstance(env, str):
+        import hapg.envs  # noqa: F401  (registers the continuous cart-pole)
+
+        try:
+            kwargs = {} if horizon is None else {"max_episode_steps": horizon}
+            return gym.make(env, **kwargs)
+        except gym.error.Error as e:
+            raise EnvError(f"env: cannot make {env!r}: {e}") from None
+    if callable(env):
+        made = env()
+        if not isinstance(made, gym.Env):
+            raise EnvError(f"env: the factory returned {type(made).__name__}, not a gymnasium.Env")
+        return made
+    raise EnvError(f"env: expected an env id or a factory, got {type(env).__name__}")
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """What the algorithms need to know about an env before sampling from it."""
+
+    obs_dim: int
+    discrete: bool
+    act_dim: int  # action width, or the number of actions of a Discrete space
+    horizon: int
+
+
+def describe_env(env: gym.Env, horizon: int | None) -> EnvInfo:
+    """Check that ``env`` has a flat Box observation and a Box or Discrete action space."""
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise EnvError(f"env: expected a 1-D Box observation space, got {obs_space}")
+    if horizon is None:
+        horizon = env.spec.max_episode_steps if env.spec is not None else None
+        if horizon is None:
+            raise EnvError("horizon: the env has no time limit; pass a horizon")
+    if horizon < 1:
+        raise EnvError(f"horizon: expected a positive step count, got {horizon}")
+    if isinstance(act_space, gym.spaces.Discrete):
+        if act_space.start != 0:
+            raise EnvError("env: Discrete action spaces must start at 0")
+        return EnvInfo(obs_space.shape[0], True, int(act_space.n), horizon)
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        return EnvInfo(obs_space.shape[0], False, act_space.shape[0], horizon)
+    raise EnvError(f"env: expected a Box or Discrete action space, got {act_space}")
+
+
+@dataclass
+class RolloutStats:
+    """Where a worker's time went during one call."""
+
+    env_step_seconds: float = 0.0
+    total_seconds: float = 0.0
+
+
+def rollout(
+    env: gym.Env,
+    policy: Policy,
+    horizon: int,
+    n_probes: int,
+    theta: NDArray[np.float64],
+    direction: NDArray[np.float64] | None,
+    seed_seq: np.random.SeedSequence,
+) -> tuple[Batch, RolloutStats]:
+    """Complete trajectories totalling at least ``n_probes`` steps, on one env.
+
+    Without ``direction`` every trajectory runs at ``theta``. With it, trajectory j runs at
+    θ + a_j v with its own a_j ~ U[0, 1], recorded in ``Batch.alphas``.
+    """
+    started = time.perf_counter()
+    env_ss, space_ss, noise_ss, alpha_ss = seed_seq.spawn(4)
+    noise_rng = np.random.Generator(np.random.PCG64(noise_ss))
+    alpha_rng = np.random.Generator(np.random.PCG64(alpha_ss))
+    env.action_space.seed(int(space_ss.generate_state(1)[0]))
+    reset_seed: int | None = int(env_ss.generate_state(1)[0])
+
+    discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    obs_dim = env.observation_space.shape[0]
+    capacity = n_probes + horizon
+    obs_buf = np.empty((capacity, obs_dim))
+    act_buf = (
+        np.empty(capacity, dtype=np.int64)
+        if discrete
+        else np.empty((capacity, env.action_space.shape[0]))
+    )
+    rew_buf = np.empty(capacity)
+    low = None if discrete else np.asarray(env.action_space.low, dtype=np.float64)
+    high = None if discrete else np.asarray(env.action_space.high, dtype=np.float64)
+    lengths: list[int] = []
+    terminated_flags: list[bool] = []
+    alphas: list[float] = []
+    step_seconds = 0.0
+    policy.set_params(theta)
+    n = 0
+    while n < n_probes:
+        if direction is not None:
+            alpha = float(alpha_rng.random())
+            alphas.append(alpha)
+            policy.set_params(theta + alpha * direction)
+        obs, _ = env.reset(seed=reset_seed)
+        reset_seed = None  # later resets continue the env's own stream, as Gymnasium intends
+        ended_by_termination = False
+        for h in range(horizon):
+            obs_buf[n + h] = obs
+            action = policy.sample(obs_buf[n + h], noise_rng)
+            act_buf[n + h] = action
+            env_action = action if discrete else np.minimum(np.maximum(action, low), high)
+            t0 = time.perf_counter()
+            obs, reward, terminated, truncated, _ = env.step(env_action)
+            step_seconds += time.perf_counter() - t0
+            rew_buf[n + h] = reward
+            if terminated or truncated:
+                ended_by_termination = bool(terminated)
+                break
+        length = h + 1
+        lengths.append(length)
+        terminated_flags.append(ended_by_termination)
+        n += length
+    batch = Batch(
+        obs=obs_buf[:n].copy(),
+        actions=act_buf[:n].copy(),
+        rewards=rew_buf[:n].copy(),
+        lengths=np.array(lengths, dtype=np.int64),
+        terminated=np.array(terminated_flags, dtype=bool),
+        alphas=np.array(alphas) if direction is not None else None,
+    )
+    return batch, RolloutStats(step_seconds, time.perf_counter() - started)
+
+
+def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy) -> None:
+    """A worker's loop: build the env once, then answer ``sample`` requests until ``close``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    import hapg
+
+    hapg.set_num_threads(1)
+    try:
+        made = make_env(env, horizon)
+    except Exception as e:  # reported to the main process, which raises it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    conn.send(("ready", None))
+    while True:
+        message = conn.recv()
+        if message[0] == "close":
+            break
+        _, n_probes, theta, direction, seed_seq = message
+        try:
+            conn.send(("ok", rollout(made, policy, horizon, n_probes, theta, direction, seed_seq)))
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
+    made.close()
+
+
+class WorkerError(RuntimeError):
+    """A worker process failed; the message carries its traceback."""
+
+
+class Sampler:
+    """Samples batches of complete trajectories at given parameters, with ``workers`` processes.
+
+    ``workers=0`` samples in the calling process, with the same streams as ``workers=1``.
+    """
+
+    def __init__(
+        self,
+        env: EnvSource,
+        policy: Policy,
+        *,
+        horizon: int,
+        seed: int,
+        workers: int = 2,
+    ) -> None:
+        if workers < 0:
+            raise ValueError(f"workers: expected 0 or more, got {workers}")
+        self.env_source = env
+        self.horizon = horizon
+        self.seed = seed
+        self.n_workers = workers
+        self.calls: dict[int, int] = {}
+        self.last_stats: list[RolloutStats] = []
+        self._policy = policy
+        self._local_env: gym.Env | None = None
+        self._conns: list[Connection] = []
+        self._procs: list[Any] = []
+        if workers == 0:
+            self._local_env = make_env(env, horizon)
+            return
+        ctx = mp.get_context(
+            "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+        )
+        for _ in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, env, horizon, policy), daemon=True)
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+        for conn in self._conns:
+            self._receive(conn)
+
+    def _receive(self, conn: Connection) -> Any:
+        try:
+            status, payload = conn.recv()
+        except EOFError:
+            raise WorkerError("a sampler worker exited unexpectedly") from None
+        if status == "error":
+            self.close()
+            raise WorkerError(f"a sampler worker failed:\n{payload}")
+        return payload
+
+    def sample(
+        self,
+        n_probes: int,
+        theta: NDArray[np.float64],
+        direction: NDArray[np.float64] | None = None,
+        *,
+        stream: int = 0,
+    ) -> Batch:
+        """Complete trajectories totalling at least ``n_probes`` env steps.
+
+        Trajectories run at ``theta``, or, given ``direction`` v, each at its own θ + a_j v
+        with a_j ~ U[0, 1]. ``stream`` keeps separate call counters, so that extra batches
+        (diagnostics, say) do not shift the training's random streams.
+        """
+        if n_probes < 1:
+            raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
+        call = self.calls.get(stream, 0)
+        shares = [n_probes // max(self.n_workers, 1)] * max(self.n_workers, 1)
+        for w in range(n_probes % max(self.n_workers, 1)):
+            shares[w] += 1
+        seeds = [
+            np.random.SeedSequence(self.seed, spawn_key=(stream, call, w))
+            for w in range(len(shares))
+        ]
+        if self._local_env is not None:
+            batch, stats = rollout(
+                self._local_env, self._policy, self.horizon, n_probes, theta, direction, seeds[0]
+            )
+            results = [(batch, stats)]
+        else:
+            active = [w for w, share in enumerate(shares) if share > 0]
+            for w in active:
+                self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
+            results = [self._receive(self._conns[w]) for w in active]
+        self.calls[stream] = call + 1
+        self.last_stats = [stats for _, stats in results]
+        return Batch.concatenate([batch for batch, _ in results])
+
+    def close(self) -> None:
+        """Stop the workers (idempotent)."""
+        for conn in self._conns:
+            try:
+                conn.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=2)
+            if proc.is_alive():
+                proc.terminate()
+        self._conns, self._procs = [], []
+        if self._local_env is not None:
+            self._local_env.close()
+            self._local_env = None
+
+    def __enter__(self) -> Sampler:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        self.close()
