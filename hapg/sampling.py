@@ -119,7 +119,11 @@ def rollout(
     θ + a_j v with its own a_j ~ U[0, 1], recorded in ``Batch.alphas``.
     """
     started = time.perf_counter()
-    env_ss, space_ss, noise_ss, alpha_ss = seed_seq.spawn(4)
+    # Children by explicit key, not seed_seq.spawn(), which would change seed_seq itself.
+    env_ss, space_ss, noise_ss, alpha_ss = (
+        np.random.SeedSequence(seed_seq.entropy, spawn_key=(*seed_seq.spawn_key, i))
+        for i in range(4)
+    )
     noise_rng = np.random.Generator(np.random.PCG64(noise_ss))
     alpha_rng = np.random.Generator(np.random.PCG64(alpha_ss))
     env.action_space.seed(int(space_ss.generate_state(1)[0]))

@@ -83,6 +83,7 @@ class Algorithm:
         self.sampler_calls: dict[int, int] = {}
         self.logger: Logger | None = None
         self._csv_rows = 0
+        self._init_algo_state()
 
     def _make_policy(self) -> Policy:
         info, c = self.env_info, self.config
@@ -92,6 +93,10 @@ class Algorithm:
         return GaussianMLPPolicy(info.obs_dim, info.act_dim, c.hidden_sizes, c.init_std, c.seed)
 
     # -- what each algorithm supplies -------------------------------------------------------
+
+    def _init_algo_state(self) -> None:
+        """Create the algorithm's own state (optimizer, running estimate)."""
+        raise NotImplementedError
 
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
         """Sample, estimate, step θ, record the algorithm's own log keys; return the batch."""

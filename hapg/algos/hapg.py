@@ -36,8 +36,7 @@ class HAPG(Algorithm):
 
     name = "hapg"
 
-    def _setup(self, *args: Any) -> None:
-        super()._setup(*args)
+    def _init_algo_state(self) -> None:
         d = self.policy.num_params
         self.theta_prev = np.zeros(d)  # θ_{t−1}
         self.estimate = np.zeros(d)  # g_{t−1}, the running gradient estimate

@@ -31,8 +31,7 @@ class REINFORCE(Algorithm):
 
     name = "reinforce"
 
-    def _setup(self, *args: Any) -> None:
-        super()._setup(*args)
+    def _init_algo_state(self) -> None:
         c = self.config
         self.optimizer: Adam | SGD = (
             Adam(c.lr, self.policy.num_params) if c.optimizer == "adam" else SGD(c.lr)

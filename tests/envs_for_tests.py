@@ -1,0 +1,59 @@
+"""Tiny envs for the sampler and training tests (importable, so worker processes can build them)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+class RecordingEnv(gym.Env):
+    """1-D state that counts steps; records the actions it is given; ends after ``end_at`` steps.
+
+    The reward is 1 per step, or NaN at step ``nan_at`` (to test the failure path).
+    """
+
+    def __init__(self, end_at: int = 7, nan_at: int | None = None, bound: float = 1.0) -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        self.action_space = gym.spaces.Box(-bound, bound, (1,), np.float32)
+        self.end_at = end_at
+        self.nan_at = nan_at
+        self.received: list[np.ndarray] = []
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([self.np_random.uniform(-1, 1), 0.0]), {}
+
+    def step(self, action):
+        self.received.append(np.array(action, dtype=np.float64))
+        self.t += 1
+        reward = float("nan") if self.nan_at is not None and self.t >= self.nan_at else 1.0
+        return np.array([0.0, self.t / 10.0]), reward, self.t >= self.end_at, False, {}
+
+
+class NanAfterEnv(RecordingEnv):
+    """Episodes of 5 steps whose rewards turn NaN after ``after`` steps in all (of this env)."""
+
+    def __init__(self, after: int = 300) -> None:
+        super().__init__(end_at=5)
+        self.after = after
+        self.total_steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.total_steps += 1
+        return (
+            obs,
+            float("nan") if self.total_steps > self.after else reward,
+            terminated,
+            truncated,
+            info,
+        )
+
+
+NAN_ENV_ID = "hapg_tests/NanAfter-v0"
+if NAN_ENV_ID not in gym.registry:
+    gym.register(NAN_ENV_ID, entry_point="envs_for_tests:NanAfterEnv", max_episode_steps=5)

@@ -1,0 +1,137 @@
+"""Every path of the ``hapg`` command, run as a user runs it: in a subprocess."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hapg.checkpoint import load_checkpoint
+
+QUICK = ["--no-progress", "--workers", "0", "--set", "m0=500", "--set", "m=100"]
+
+
+def hapg_cli(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "hapg", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess[str], *needles: str) -> None:
+    assert result.returncode == 1, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hapg: error: "), result.stderr
+    for needle in needles:
+        assert needle in lines[0]
+
+
+def test_console_script_is_installed():
+    assert (Path(sys.executable).parent / "hapg").exists()
+
+
+def test_train_then_evaluate(tmp_path):
+    run = tmp_path / "run"
+    result = hapg_cli("train", "--total-steps", "3000", "--out", run, *QUICK)
+    assert result.returncode == 0, result.stderr
+    assert "rollout/" in result.stdout and "done after" in result.stdout
+    for name in ("config.json", "progress.csv", "checkpoint.npz", "learning_curve.png"):
+        assert (run / name).exists()
+    result = hapg_cli("evaluate", run, "--episodes", "2")
+    assert result.returncode == 0, result.stderr
+    assert "mean return" in result.stdout
+
+
+def test_default_run_folder_and_refusal_to_overwrite(tmp_path):
+    first = hapg_cli("train", "--total-steps", "1000", *QUICK, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert (tmp_path / "runs" / "CartPole-hapg-seed0" / "checkpoint.npz").exists()
+    again = hapg_cli("train", "--total-steps", "1000", *QUICK, cwd=tmp_path)
+    assert_one_line_error(again, "already holds a run", "--resume")
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    args = ["--algo", "reinforce", "--set", "batch_size=500", "--no-progress", "--workers", "0"]
+    assert (
+        hapg_cli("train", "--total-steps", "4000", "--out", tmp_path / "a", *args).returncode == 0
+    )
+    assert (
+        hapg_cli("train", "--total-steps", "2000", "--out", tmp_path / "b", *args).returncode == 0
+    )
+    result = hapg_cli("train", "--resume", tmp_path / "b", "--total-steps", "4000", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    a, _ = load_checkpoint(tmp_path / "a")
+    b, _ = load_checkpoint(tmp_path / "b")
+    assert (a["theta"] == b["theta"]).all()
+
+
+def test_resume_refuses_new_settings(tmp_path):
+    assert (
+        hapg_cli("train", "--total-steps", "500", "--out", tmp_path / "r", *QUICK).returncode == 0
+    )
+    assert_one_line_error(hapg_cli("train", "--resume", tmp_path / "r", "--seed", "2"), "--seed")
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (["--env", "NoSuchEnv-v9"], ["NoSuchEnv-v9"]),
+        (["--set", "lr=fast"], ["lr", "float"]),
+        (["--set", "lr=-1"], ["lr"]),
+        (["--set", "colour=blue"], ["colour", "unknown"]),
+        (["--preset", "paper", "--env", "CartPole-v1"], ["preset"]),
+        (["--total-steps", "0"], ["total_steps"]),
+    ],
+)
+def test_bad_input_gives_one_line(tmp_path, args, needles):
+    assert_one_line_error(hapg_cli("train", "--out", tmp_path / "x", *args, *QUICK), *needles)
+
+
+def test_unwritable_folder_gives_one_line(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert_one_line_error(hapg_cli("train", "--out", blocker / "run", *QUICK), "a-file")
+
+
+def test_evaluate_missing_run_gives_one_line(tmp_path):
+    assert_one_line_error(hapg_cli("evaluate", tmp_path / "nothing"), "no checkpoint")
+
+
+def test_bad_flag_is_a_usage_error():
+    result = hapg_cli("train", "--algo", "ppo")
+    assert result.returncode == 2 and "invalid choice" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hapg", "train", "--total-steps", "100000000", "--out", str(run),
+         "--no-progress", "--workers", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        progress = run / "progress.csv"
+        if progress.exists() and len(progress.read_text().splitlines()) > 3:
+            break
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    _, meta = load_checkpoint(run)
+    with (run / "progress.csv").open() as f:
+        assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
+    result = hapg_cli("train", "--resume", run, "--total-steps", str(meta["num_timesteps"] + 2000),
+                      "--no-progress")  # fmt: skip
+    assert result.returncode == 0, result.stderr

@@ -1,0 +1,259 @@
+"""The sampler, the returns, the baseline and the continuous cart-pole.
+
+Everything here is exact: counts, bit-for-bit equalities and closed forms.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from envs_for_tests import RecordingEnv
+
+import hapg
+from hapg.baselines import LinearFeatureBaseline, linear_features
+from hapg.batch import Batch
+from hapg.envs import CONTINUOUS_CARTPOLE_ID, ContinuousCartPoleEnv
+from hapg.returns import center_and_scale, discounted_returns
+from hapg.sampling import EnvError, Sampler, describe_env, make_env, rollout
+
+# -- the continuous cart-pole ---------------------------------------------------------------
+
+
+def test_cartpole_passes_gymnasium_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        # Advice, not errors: the paper's force range is [−10, 10] where Gymnasium recommends
+        # [−1, 1], and the velocities are unbounded, as in Gymnasium's own CartPole.
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized space.*")
+        warnings.filterwarnings("ignore", message=".*infinity. This is probably too.*")
+        check_env(gym.make(CONTINUOUS_CARTPOLE_ID).unwrapped)
+
+
+def test_cartpole_reset_within_five_percent_of_bounds():
+    env = gym.make(CONTINUOUS_CARTPOLE_ID)
+    bounds = np.array([2.4, 4.0, 0.2, 4.0])
+    starts = np.array([env.reset(seed=s)[0] for s in range(200)])
+    assert np.all(np.abs(starts) <= 0.05 * bounds)
+    # Uniform on the box: every coordinate uses most of its range over 200 draws.
+    assert np.all(starts.max(axis=0) > 0.04 * bounds) and np.all(
+        starts.min(axis=0) < -0.04 * bounds
+    )
+
+
+def test_cartpole_reward_termination_and_clipping():
+    env = ContinuousCartPoleEnv()
+    env.reset(seed=0)
+    env.state = np.array([0.0, 0.0, 0.1, 0.0])
+    obs, reward, terminated, truncated, _ = env.step(np.array([25.0]))  # clipped to 10
+    assert not terminated and not truncated
+    assert reward == pytest.approx(10.0 - (1.0 - np.cos(obs[2])) - 1e-5 * 10.0**2, abs=1e-12)
+    # Same step with force exactly 10 gives the same next state: the env clips the force.
+    env.state = np.array([0.0, 0.0, 0.1, 0.0])
+    obs10, *_ = env.step(np.array([10.0]))
+    np.testing.assert_array_equal(obs, obs10)
+    env.state = np.array([2.39, 5.0, 0.0, 0.0])
+    _, reward, terminated, _, _ = env.step(np.array([0.0]))
+    assert terminated and reward == 0.0  # rllab pays nothing on the step that fails
+    env.state = np.array([0.0, 0.0, 0.199, 3.0])
+    assert env.step(np.array([0.0]))[2]
+
+
+def test_cartpole_registered_with_paper_horizon():
+    assert gym.spec(CONTINUOUS_CARTPOLE_ID).max_episode_steps == 100
+    assert hapg.HAPG("CartPole", verbose=0).config.env == CONTINUOUS_CARTPOLE_ID
+
+
+# -- returns and the baseline ---------------------------------------------------------------
+
+
+def _batch(rewards: list[list[float]], obs_dim: int = 2) -> Batch:
+    lengths = np.array([len(r) for r in rewards], dtype=np.int64)
+    n = int(lengths.sum())
+    return Batch(
+        obs=np.arange(n * obs_dim, dtype=np.float64).reshape(n, obs_dim) / 7.0,
+        actions=np.zeros((n, 1)),
+        rewards=np.array([x for r in rewards for x in r], dtype=np.float64),
+        lengths=lengths,
+        terminated=np.zeros(len(lengths), dtype=bool),
+    )
+
+
+def test_discounted_returns_match_their_definitions():
+    rewards = [[1.0, 2.0, 3.0], [4.0], [0.5, -1.0]]
+    batch = _batch(rewards)
+    g = 0.9
+    # Written out by hand: Ψ_h = Σ_{i≥h} γ^{i−h} r_i and Σ_{i≥h} γ^i r_i, i counted per trajectory.
+    to_go = [1 + g * 2 + g**2 * 3, 2 + g * 3, 3, 4, 0.5 - g, -1]
+    start = [to_go[0], g * to_go[1], g**2 * to_go[2], 4, 0.5 - g, g * -1]
+    np.testing.assert_allclose(discounted_returns(batch, g, "reward_to_go"), to_go, rtol=1e-15)
+    np.testing.assert_allclose(discounted_returns(batch, g, "from_start"), start, rtol=1e-15)
+    np.testing.assert_array_equal(
+        discounted_returns(batch, 1.0, "reward_to_go"), discounted_returns(batch, 1.0, "from_start")
+    )
+    with pytest.raises(ValueError, match="psi"):
+        discounted_returns(batch, g, "gae")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="gamma"):
+        discounted_returns(batch, 1.5, "from_start")
+
+
+def test_center_and_scale_divides_by_the_standard_deviation():
+    psi = np.array([1.0, 3.0, 5.0, 7.0])
+    out = center_and_scale(psi)
+    np.testing.assert_allclose(out, (psi - 4.0) / (np.sqrt(5.0) + 1e-8), rtol=1e-15)
+
+
+def test_linear_features_are_garages():
+    obs = np.array([[0.5, -20.0], [3.0, 12.0]])
+    steps = np.array([0, 150])
+    phi = linear_features(obs, steps)
+    expected = np.array(
+        [
+            [0.5, -10.0, 0.25, 100.0, 0.0, 0.0, 0.0, 1.0],
+            [3.0, 10.0, 9.0, 100.0, 1.5, 2.25, 3.375, 1.0],
+        ]
+    )
+    np.testing.assert_allclose(phi, expected, rtol=1e-15)
+
+
+def test_linear_baseline_is_zero_until_fitted_then_fits_a_linear_target():
+    batch = _batch([[1.0] * 6, [2.0] * 4])
+    baseline = LinearFeatureBaseline()
+    np.testing.assert_array_equal(baseline.predict(batch), np.zeros(10))
+    phi = linear_features(batch.obs, batch.step_index)
+    w = np.linspace(-1.0, 1.0, phi.shape[1])
+    baseline.fit(batch, phi @ w)
+    # A target in the feature span is fitted up to the ridge term λ = 1e-5 (relative size ~λ/σ²).
+    np.testing.assert_allclose(baseline.predict(batch), phi @ w, atol=1e-3)
+    restored = LinearFeatureBaseline()
+    restored.set_state(baseline.get_state())
+    np.testing.assert_array_equal(restored.predict(batch), baseline.predict(batch))
+
+
+# -- the sampler ------------------------------------------------------------------------------
+
+
+def _policy(obs_dim: int = 2, act_dim: int = 1, seed: int = 0) -> hapg.GaussianMLPPolicy:
+    return hapg.GaussianMLPPolicy(obs_dim, act_dim, (4,), init_std=0.5, seed=seed)
+
+
+def test_probe_counting_and_complete_trajectories():
+    policy = _policy(4)
+    with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=1, workers=0) as sampler:
+        batch = sampler.sample(1000, policy.get_params())
+    starts_after_target = np.cumsum(batch.lengths)[:-1] >= 1000
+    assert batch.n_steps >= 1000
+    assert not starts_after_target.any()  # no episode started once the budget was reached
+    assert np.all(batch.lengths <= 100)
+    # A trajectory ends at `terminated`, or at the horizon.
+    assert np.all(batch.terminated | (batch.lengths == 100))
+    assert sampler.calls == {0: 1}
+
+
+def test_horizon_cuts_trajectories():
+    policy = _policy()
+    with Sampler(lambda: RecordingEnv(end_at=50), policy, horizon=7, seed=0, workers=0) as s:
+        batch = s.sample(30, policy.get_params())
+    np.testing.assert_array_equal(batch.lengths, [7] * 5)
+    assert not batch.terminated.any()
+    np.testing.assert_array_equal(batch.step_index, np.tile(np.arange(7), 5))
+
+
+def test_same_seed_same_batch_and_local_equals_one_worker():
+    policy = _policy(4)
+    theta = policy.get_params()
+    batches = []
+    for workers in (0, 1, 0):
+        with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=5, workers=workers) as s:
+            batches.append(s.sample(500, theta))
+    for other in batches[1:]:
+        for field in ("obs", "actions", "rewards", "lengths", "terminated"):
+            np.testing.assert_array_equal(getattr(batches[0], field), getattr(other, field))
+    with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=6, workers=0) as s:
+        assert not np.array_equal(s.sample(500, theta).obs[:10], batches[0].obs[:10])
+
+
+def test_two_workers_are_reproducible_and_split_the_budget():
+    policy = _policy(4)
+    theta = policy.get_params()
+    runs = []
+    for _ in range(2):
+        with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=3, workers=2) as s:
+            runs.append((s.sample(600, theta), s.sample(600, theta), list(s.last_stats)))
+    for a, b in zip(runs[0][:2], runs[1][:2], strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(runs[0][0].obs[:5], runs[0][1].obs[:5])  # calls differ
+    assert len(runs[0][2]) == 2  # both workers took a share
+
+
+def test_streams_do_not_disturb_each_other():
+    policy = _policy(4)
+    theta = policy.get_params()
+    with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=3, workers=0) as s:
+        plain = [s.sample(300, theta).obs for _ in range(2)]
+    with Sampler(CONTINUOUS_CARTPOLE_ID, policy, horizon=100, seed=3, workers=0) as s:
+        first = s.sample(300, theta).obs
+        s.sample(300, theta, stream=1)  # e.g. a diagnostic batch
+        second = s.sample(300, theta).obs
+    np.testing.assert_array_equal(plain[0], first)
+    np.testing.assert_array_equal(plain[1], second)
+
+
+def test_each_trajectory_runs_at_its_own_interpolation_point():
+    policy = _policy(4)
+    theta = policy.get_params()
+    direction = np.random.default_rng(0).normal(size=theta.shape)
+    env = make_env(CONTINUOUS_CARTPOLE_ID, 100)
+    seed_seq = np.random.SeedSequence(9)
+    batch, _ = rollout(env, policy, 100, 400, theta, direction, seed_seq)
+    assert batch.alphas is not None and len(np.unique(batch.alphas)) == batch.n_trajectories
+    assert np.all((batch.alphas >= 0) & (batch.alphas < 1))
+    np.testing.assert_array_equal(policy.get_params(), theta + batch.alphas[-1] * direction)
+    # The noise and env streams do not depend on the alphas, so the first trajectory is the
+    # one a plain rollout at θ + a_0 v gives, bit for bit.
+    single, _ = rollout(env, policy, 100, 1, theta + batch.alphas[0] * direction, None, seed_seq)
+    rows = batch.trajectory(0)
+    np.testing.assert_array_equal(single.actions, batch.actions[rows])
+    np.testing.assert_array_equal(single.obs, batch.obs[rows])
+
+
+def test_gaussian_actions_clipped_for_the_env_and_kept_unclipped_in_the_batch():
+    policy = hapg.GaussianMLPPolicy(2, 1, (), init_std=5.0, seed=0)
+    env = RecordingEnv(end_at=20, bound=1.0)
+    batch, _ = rollout(env, policy, 20, 200, policy.get_params(), None, np.random.SeedSequence(0))
+    received = np.array(env.received)
+    assert np.abs(batch.actions).max() > 1.0  # σ = 5: many samples leave [−1, 1]
+    np.testing.assert_array_equal(received, np.clip(batch.actions, -1.0, 1.0))
+
+
+def test_discrete_env_samples_int_actions():
+    policy = hapg.CategoricalMLPPolicy(4, 2, (8,), seed=0)
+    with Sampler("CartPole-v1", policy, horizon=200, seed=0, workers=0) as s:
+        batch = s.sample(300, policy.get_params())
+    assert batch.actions.dtype == np.int64 and set(np.unique(batch.actions)) <= {0, 1}
+
+
+def test_bad_envs_are_named():
+    with pytest.raises(EnvError, match="NoSuchEnv-v0"):
+        make_env("NoSuchEnv-v0")
+    with pytest.raises(EnvError, match="1-D Box observation"):
+        describe_env(gym.make("Blackjack-v1"), 10)  # a Tuple observation
+    with pytest.raises(EnvError, match="Box or Discrete action"):
+        env = RecordingEnv()
+        env.action_space = gym.spaces.MultiDiscrete([2, 3])
+        describe_env(env, 10)
+    with pytest.raises(ValueError, match="n_probes"):
+        policy = _policy()
+        Sampler(lambda: RecordingEnv(), policy, horizon=5, seed=0, workers=0).sample(
+            0, policy.get_params()
+        )
+
+
+def test_worker_failure_is_reported():
+    policy = _policy()
+    with pytest.raises(hapg.sampling.WorkerError, match="cannot make"):
+        Sampler("NoSuchEnv-v0", policy, horizon=5, seed=0, workers=1)

@@ -1,0 +1,198 @@
+"""The algorithms end to end: presets, learning, save/load, resume bit for bit, failures."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from envs_for_tests import NAN_ENV_ID
+
+import hapg
+from hapg.checkpoint import load_checkpoint
+from hapg.presets import TABLE_1
+
+TIME_COLUMNS = {"time/fps", "time/time_elapsed"}  # wall-clock values; everything else is exact
+
+
+def _rows(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "progress.csv").open() as f:
+        return [
+            {k: v for k, v in row.items() if k not in TIME_COLUMNS} for row in csv.DictReader(f)
+        ]
+
+
+def _small(algo: type[hapg.algos.Algorithm], run_dir: Path | None, **kw) -> hapg.algos.Algorithm:
+    settings = dict(
+        seed=3, verbose=0, workers=0, run_dir=run_dir, baseline="linear", checkpoint_every=2
+    )
+    settings.update(kw)
+    if algo is hapg.HAPG:
+        settings.setdefault("m0", 600)
+        settings.setdefault("m", 150)
+        settings.setdefault("epoch_length", 3)
+    else:
+        settings.setdefault("batch_size", 400)
+    return algo("CartPole", **settings)
+
+
+def test_presets_are_table_1():
+    for name, task in TABLE_1.items():
+        h = hapg.HAPG(name, verbose=0).config
+        r = hapg.REINFORCE(name, verbose=0).config
+        assert (h.horizon, h.hidden_sizes, h.total_steps) == (
+            task.horizon,
+            task.hidden_sizes,
+            task.total_steps,
+        )
+        assert (h.lr, h.m0, h.m, h.epoch_length) == (
+            task.hapg_lr,
+            task.hapg_m0,
+            task.hapg_m,
+            task.hapg_p,
+        )
+        assert (r.lr, r.batch_size, r.baseline) == (
+            task.reinforce_lr,
+            task.reinforce_batch,
+            task.baseline,
+        )
+        assert not h.center_adv and r.center_adv
+    assert hapg.HAPG("CartPole", verbose=0).config.baseline == "none"
+
+
+def test_both_algorithms_start_from_the_same_policy():
+    a = hapg.HAPG("Walker2d-v5", seed=4, verbose=0)
+    b = hapg.REINFORCE("Walker2d-v5", seed=4, verbose=0)
+    np.testing.assert_array_equal(a.policy.get_params(), b.policy.get_params())
+    assert not np.array_equal(
+        a.policy.get_params(), hapg.HAPG("Walker2d-v5", seed=5, verbose=0).policy.get_params()
+    )
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match="lr"):
+        hapg.HAPG("CartPole", lr=-1.0)
+    with pytest.raises(ValueError, match="unknown settings"):
+        hapg.HAPG("CartPole", learning_rate=0.1)
+    with pytest.raises(ValueError, match="preset"):
+        hapg.HAPG("CartPole-v1", preset="paper")
+    with pytest.raises(ValueError, match="NoSuchEnv"):
+        hapg.HAPG("NoSuchEnv-v3")
+
+
+@pytest.mark.parametrize("algo", [hapg.HAPG, hapg.REINFORCE])
+def test_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path, algo):
+    straight = _small(algo, tmp_path / "straight").learn(4000)
+    _small(algo, tmp_path / "split").learn(1500)
+    resumed = hapg.load(tmp_path / "split")
+    resumed.verbose = 0
+    resumed.learn(4000)
+    np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
+    assert straight.num_timesteps == resumed.num_timesteps
+    assert _rows(tmp_path / "straight") == _rows(tmp_path / "split")
+    a, _ = load_checkpoint(tmp_path / "straight")
+    b, _ = load_checkpoint(tmp_path / "split")
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_two_workers_resume_bit_for_bit(tmp_path):
+    straight = _small(hapg.HAPG, tmp_path / "a", workers=2).learn(3000)
+    _small(hapg.HAPG, tmp_path / "b", workers=2).learn(1000)
+    resumed = hapg.load(tmp_path / "b")
+    resumed.verbose = 0
+    resumed.learn(3000)
+    np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
+    assert _rows(tmp_path / "a") == _rows(tmp_path / "b")
+
+
+def test_interrupt_keeps_the_last_complete_iteration(tmp_path):
+    def stop_at_five(algo):
+        if algo.iteration == 5:
+            raise KeyboardInterrupt
+
+    run = _small(hapg.HAPG, tmp_path / "run", checkpoint_every=100)
+    with pytest.raises(KeyboardInterrupt):
+        run.learn(10_000, callback=stop_at_five)
+    _, meta = load_checkpoint(tmp_path / "run")
+    assert meta["iteration"] == 5  # saved on Ctrl-C although no periodic checkpoint was due
+    assert len(_rows(tmp_path / "run")) == 5
+    resumed = hapg.load(tmp_path / "run")
+    resumed.verbose = 0
+    resumed.learn(6000)
+    straight = _small(hapg.HAPG, tmp_path / "straight").learn(6000)
+    np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
+
+
+def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(tmp_path):
+    run = hapg.REINFORCE(
+        NAN_ENV_ID, seed=0, verbose=0, workers=0, batch_size=100, checkpoint_every=1,
+        run_dir=tmp_path / "run",
+    )  # fmt: skip
+    with pytest.raises(hapg.TrainingError, match=r"iteration 3: the return is not finite"):
+        run.learn(10_000)
+    _, meta = load_checkpoint(tmp_path / "run")
+    assert meta["iteration"] == 3 and meta["num_timesteps"] == 300
+
+
+def test_learns_on_the_continuous_cartpole():
+    """REINFORCE with Table 1's CartPole settings reaches a high return on a small budget.
+
+    Not a statistical claim about the algorithm: a fixed seed, checked against a wide margin
+    (the random policy scores about 300, a balanced pole 1000).
+    """
+    run = hapg.REINFORCE("CartPole", seed=0, verbose=0, workers=0)
+    start, _ = run.evaluate(5)
+    run.learn(150_000)
+    end, _ = run.evaluate(5)
+    assert end > start + 300
+
+
+def test_save_load_and_evaluate(tmp_path):
+    run = _small(hapg.REINFORCE, None).learn(800)
+    run.save(tmp_path / "model.npz")
+    loaded = hapg.load(tmp_path / "model.npz")
+    assert isinstance(loaded, hapg.REINFORCE) and loaded.run_dir is None
+    np.testing.assert_array_equal(run.policy.get_params(), loaded.policy.get_params())
+    np.testing.assert_array_equal(run.optimizer.m, loaded.optimizer.m)
+    assert loaded.evaluate(3, seed=1) == run.evaluate(3, seed=1)
+    with pytest.raises(ValueError, match="episodes"):
+        run.evaluate(0)
+    (tmp_path / "junk.npz").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a hapg checkpoint"):
+        hapg.load(tmp_path / "junk.npz")
+
+
+def test_run_folder_contents(tmp_path):
+    _small(hapg.HAPG, tmp_path / "run").learn(2000)
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["config"]["algo"] == "hapg" and record["config"]["m"] == 150
+    assert set(record["versions"]) >= {"hapg", "numpy", "gymnasium", "mujoco"}
+    assert "git_commit" in record
+    rows = _rows(tmp_path / "run")
+    assert {"rollout/ep_rew_mean", "rollout/ep_len_mean", "time/system_probes",
+            "train/grad_norm", "train/step_length"} <= set(rows[0])  # fmt: skip
+    probes = [int(r["time/system_probes"]) for r in rows]
+    assert probes == sorted(probes) and probes[-1] >= 2000
+    assert (tmp_path / "run" / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_discrete_env_trains():
+    run = hapg.HAPG("CartPole-v1", seed=0, verbose=0, workers=0, m0=500, m=100, hidden_sizes=(8,))
+    assert isinstance(run.policy, hapg.CategoricalMLPPolicy)
+    run.learn(2000)
+    assert run.num_timesteps >= 2000
+
+
+def test_hapg_steps_are_normalized_and_epochs_restart():
+    run = _small(hapg.HAPG, None, lr=0.07)
+    steps = []
+
+    def record(algo):
+        steps.append(algo.policy.get_params() - algo.theta_prev)
+
+    run.learn(3000, callback=record)
+    np.testing.assert_allclose([np.linalg.norm(s) for s in steps], 0.07, rtol=1e-12)
