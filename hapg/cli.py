@@ -25,15 +25,16 @@ def _parser() -> argparse.ArgumentParser:
     train = commands.add_parser(
         "train",
         help="train a policy (default: HAPG on the continuous cart-pole)",
-        description="Train a policy. With no flags: HAPG on the continuous cart-pole, "
-        "Table 1's settings, into runs/CartPole-hapg-seed0.",
+        description="Train a policy. With no flags: HAPG on the paper's continuous cart-pole "
+        "with hapg's default settings, into runs/CartPole-hapg-seed0.",
     )
     train.add_argument("--env", help=f"Table 1 task or Gymnasium id (default {DEFAULT_ENV})")
     train.add_argument("--algo", choices=("hapg", "reinforce"), help="default hapg")
     train.add_argument(
         "--preset",
         choices=("paper", "default"),
-        help="paper: Table 1's settings (the default for its six tasks); default: generic ones",
+        help="paper: Table 1's settings as printed (its six tasks only); default (the default): "
+        "Table 1's with the changes listed in hapg/presets.py, or generic ones for other envs",
     )
     train.add_argument("--seed", type=int, help="run seed (default 0)")
     train.add_argument("--total-steps", type=int, help="budget in system probes")

@@ -42,6 +42,18 @@ TABLE_1: dict[str, TaskPreset] = {
 
 PRESETS = ("paper", "default")
 
+# The "default" preset is Table 1 with the changes that hapg's own measurements support; "paper"
+# is always Table 1 as printed. Each change names the measurement behind it.
+DEFAULT_CHANGES: dict[str, dict[str, Any]] = {
+    # `python benchmarks/cartpole_settings.py` (5e5 probes, mean episode return of the first
+    # and last 50k probes, seeds 0–7; its output is in benchmarks/results_cartpole_settings.txt):
+    # HAPG with Table 1's settings (no baseline, |M0| = 1000, |M| = 100) mostly ended below where
+    # it started, while REINFORCE reached 1000. The inner batches were too small for the
+    # variance of Δ without a baseline; the linear baseline with |M0| = 5000 and |M| = 1000
+    # made it rise on most seeds. Both algorithms get the baseline, as in the paper's runs.
+    "CartPole": {"baseline": "linear", "m0": 5000, "m": 1000},
+}
+
 
 def resolve_env(env: str) -> str:
     """A preset task name ("CartPole") to its env id; other ids pass through."""
@@ -67,20 +79,21 @@ def make_config(
 ) -> RunConfig:
     """The settings of a run.
 
-    ``preset="paper"`` takes Table 1's column for ``env`` (an error for other envs);
-    ``"default"`` takes RunConfig's defaults with the env's own time limit as horizon. Without
-    a preset, a Table 1 task gets "paper" and any other env "default". ``overrides`` are
-    RunConfig fields and win over the preset.
+    ``preset="paper"`` takes Table 1's column for ``env`` (an error for other envs).
+    ``"default"``, also used when ``preset`` is None, takes Table 1's column with
+    :data:`DEFAULT_CHANGES` for a Table 1 task, and RunConfig's defaults with the env's own
+    time limit as horizon for any other env. ``overrides`` are RunConfig fields and win over
+    the preset.
     """
     task = task_name(env)
     if preset is None:
-        preset = "paper" if task is not None else "default"
+        preset = "default"
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
     if algo not in ("hapg", "reinforce"):
         raise ValueError(f"algo: expected 'hapg' or 'reinforce', got {algo!r}")
     config = RunConfig(env=resolve_env(env), algo=algo, seed=seed)  # type: ignore[arg-type]
-    if preset == "paper":
+    if preset == "paper" or (preset == "default" and task is not None):
         if task is None:
             raise ValueError(
                 f"preset: 'paper' exists only for Table 1's tasks {sorted(TABLE_1)}, not {env!r}"
@@ -98,6 +111,8 @@ def make_config(
             m=t.hapg_m,
             epoch_length=t.hapg_p,
         )
+        if preset == "default":
+            config = replace(config, **DEFAULT_CHANGES.get(task, {}))
     elif horizon is None:
         horizon = _env_time_limit(config.env)
         if horizon is None:

@@ -12,7 +12,7 @@ from envs_for_tests import NAN_ENV_ID
 
 import hapg
 from hapg.checkpoint import load_checkpoint
-from hapg.presets import TABLE_1
+from hapg.presets import DEFAULT_CHANGES, TABLE_1
 
 TIME_COLUMNS = {"time/fps", "time/time_elapsed"}  # wall-clock values; everything else is exact
 
@@ -40,8 +40,8 @@ def _small(algo: type[hapg.algos.Algorithm], run_dir: Path | None, **kw) -> hapg
 
 def test_presets_are_table_1():
     for name, task in TABLE_1.items():
-        h = hapg.HAPG(name, verbose=0).config
-        r = hapg.REINFORCE(name, verbose=0).config
+        h = hapg.HAPG(name, preset="paper", verbose=0).config
+        r = hapg.REINFORCE(name, preset="paper", verbose=0).config
         assert (h.horizon, h.hidden_sizes, h.total_steps) == (
             task.horizon,
             task.hidden_sizes,
@@ -59,7 +59,18 @@ def test_presets_are_table_1():
             task.baseline,
         )
         assert not h.center_adv and r.center_adv
-    assert hapg.HAPG("CartPole", verbose=0).config.baseline == "none"
+    assert hapg.HAPG("CartPole", preset="paper", verbose=0).config.baseline == "none"
+
+
+def test_default_preset_is_table_1_with_the_listed_changes():
+    for name in TABLE_1:
+        for algo in (hapg.HAPG, hapg.REINFORCE):
+            paper = algo(name, preset="paper", verbose=0).config.to_dict()
+            default = algo(name, verbose=0).config.to_dict()
+            changed = {k for k in paper if paper[k] != default[k]}
+            assert changed == set(DEFAULT_CHANGES.get(name, {}))
+                {"m0", "m"} if algo is hapg.REINFORCE else set()
+            )
 
 
 def test_both_algorithms_start_from_the_same_policy():

@@ -82,6 +82,7 @@ class Algorithm:
         self.elapsed_seconds = 0.0
         self.sampler_calls: dict[int, int] = {}
         self.logger: Logger | None = None
+        self.last_log: dict[str, Any] = {}  # the latest iteration's logged values, for callbacks
         self._csv_rows = 0
         self._init_algo_state()
 
@@ -165,6 +166,7 @@ class Algorithm:
                 self.sampler_calls = dict(sampler.calls)
                 self.elapsed_seconds = time.perf_counter() - started
                 self._record_common(logger, batch, steps_at_start)
+                self.last_log = dict(logger.values)
                 logger.dump(self.num_timesteps, show=self.iteration % self.log_interval == 0)
                 self._csv_rows = logger.rows_written
                 if bar is not None:
