@@ -69,8 +69,6 @@ def test_default_preset_is_table_1_with_the_listed_changes():
             default = algo(name, verbose=0).config.to_dict()
             changed = {k for k in paper if paper[k] != default[k]}
             assert changed == set(DEFAULT_CHANGES.get(name, {}))
-                {"m0", "m"} if algo is hapg.REINFORCE else set()
-            )
 
 
 def test_both_algorithms_start_from_the_same_policy():
