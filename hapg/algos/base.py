@@ -300,8 +300,9 @@ class Algorithm:
         """
         if episodes < 1:
             raise ValueError(f"episodes: expected 1 or more, got {episodes}")
-        env = make_env(self.config.env, self.config.horizon)
-        if video_folder is not None:
+        if video_folder is None:
+            env = make_env(self.config.env, self.config.horizon)
+        else:
             env = _video_env(self.config, Path(video_folder))
         rng = np.random.default_rng(seed)
         space = env.action_space
@@ -336,6 +337,11 @@ def _video_env(config: RunConfig, folder: Path) -> Any:
         import moviepy  # noqa: F401
     except ImportError:
         raise RuntimeError("video: recording needs moviepy (pip install moviepy)") from None
+    plain = make_env(config.env, config.horizon)
+    modes = plain.metadata.get("render_modes", [])
+    plain.close()
+    if "rgb_array" not in modes:
+        raise RuntimeError(f"video: {config.env} cannot render frames (its render modes: {modes})")
     try:
         env = gym.make(config.env, max_episode_steps=config.horizon, render_mode="rgb_array")
     except Exception as e:
