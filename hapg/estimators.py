@@ -44,8 +44,9 @@ def hapg_correction(
     theta_now = policy.get_params()
     total = np.zeros(policy.num_params)
     try:
+        starts = batch.starts.tolist()  # once: Batch.trajectory(j) would recompute them per call
         for j, alpha in enumerate(batch.alphas.tolist()):
-            rows = batch.trajectory(j)
+            rows = slice(starts[j], starts[j] + int(batch.lengths[j]))
             policy.set_params(theta_prev + alpha * direction)
             _, delta = policy.hapg_terms(
                 batch.obs[rows],

@@ -102,6 +102,14 @@ def test_unwritable_folder_gives_one_line(tmp_path):
     assert_one_line_error(hapg_cli("train", "--out", blocker / "run", *QUICK), "a-file")
 
 
+def test_video_of_an_env_that_cannot_render_gives_one_line(tmp_path):
+    assert (
+        hapg_cli("train", "--total-steps", "500", "--out", tmp_path / "r", *QUICK).returncode == 0
+    )
+    # Without moviepy the error says so; with it, that the cart-pole has no rgb_array mode.
+    assert_one_line_error(hapg_cli("evaluate", tmp_path / "r", "--video"), "video")
+
+
 def test_evaluate_missing_run_gives_one_line(tmp_path):
     assert_one_line_error(hapg_cli("evaluate", tmp_path / "nothing"), "no checkpoint")
 
