@@ -11,8 +11,8 @@ numbers are the same on every run of this command on one machine; only the timin
 The rows are:
 - REINFORCE and HAPG with ``preset="paper"`` (Table 1 as printed: no baseline; HAPG
   |M0| = 1000, |M| = 100, p = 10, η = 0.05);
-- both with hapg's default preset (the linear baseline; HAPG |M0| = 5000, |M| = 1000);
-- HAPG with |M| = 2000, to see whether larger inner batches help further.
+- both with hapg's default preset (the linear baseline; HAPG |M0| = 5000, |M| = 2000);
+- HAPG with the default preset but |M| = 1000, to show what the inner batch size does.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ VARIANTS: dict[str, tuple[type, dict]] = {
     "REINFORCE, default": (hapg.REINFORCE, {}),
     "HAPG, paper": (hapg.HAPG, {"preset": "paper"}),
     "HAPG, default": (hapg.HAPG, {}),
-    "HAPG, default, |M| = 2000": (hapg.HAPG, {"m": 2000}),
+    "HAPG, default, |M| = 1000": (hapg.HAPG, {"m": 1000}),
 }
 
 

@@ -42,7 +42,9 @@ class LinearFeatureBaseline:
         rhs = features.T @ targets
         reg = self.reg_coeff
         for _ in range(5):
-            weights = np.linalg.lstsq(gram + reg * np.eye(len(gram)), rhs, rcond=None)[0]
+            weights = np.asarray(
+                np.linalg.lstsq(gram + reg * np.eye(len(gram)), rhs, rcond=None)[0], np.float64
+            )
             if np.all(np.isfinite(weights)):
                 self.weights = weights
                 return

@@ -45,13 +45,14 @@ PRESETS = ("paper", "default")
 # The "default" preset is Table 1 with the changes that hapg's own measurements support; "paper"
 # is always Table 1 as printed. Each change names the measurement behind it.
 DEFAULT_CHANGES: dict[str, dict[str, Any]] = {
-    # `python benchmarks/cartpole_settings.py` (5e5 probes, mean episode return of the first
-    # and last 50k probes, seeds 0–7; its output is in benchmarks/results_cartpole_settings.txt):
-    # HAPG with Table 1's settings (no baseline, |M0| = 1000, |M| = 100) mostly ended below where
-    # it started, while REINFORCE reached 1000. The inner batches were too small for the
-    # variance of Δ without a baseline; the linear baseline with |M0| = 5000 and |M| = 1000
-    # made it rise on most seeds. Both algorithms get the baseline, as in the paper's runs.
-    "CartPole": {"baseline": "linear", "m0": 5000, "m": 1000},
+    # `python benchmarks/cartpole_settings.py` (5e5 probes, seeds 0–7, 2 workers; its output is
+    # in benchmarks/results_cartpole_settings.txt): with Table 1's settings (no baseline,
+    # |M0| = 1000, |M| = 100) HAPG ended below where it started on 7 of 8 seeds (median
+    # return of the last 10 % of the budget: 146), while REINFORCE reached 1000. The inner
+    # batches were too small for the variance of Δ without a baseline. With the linear
+    # baseline, |M0| = 5000 and |M| = 2000 it rose on 7 of 8 (median 837; with |M| = 1000,
+    # median 545). Both algorithms get the baseline, as both did in the paper's runs.
+    "CartPole": {"baseline": "linear", "m0": 5000, "m": 2000},
 }
 
 

@@ -54,8 +54,7 @@ def make_env(env: EnvSource, horizon: int | None = None) -> gym.Env:
         import hapg.envs  # noqa: F401  (registers the continuous cart-pole)
 
         try:
-            kwargs = {} if horizon is None else {"max_episode_steps": horizon}
-            return gym.make(env, **kwargs)
+            return gym.make(env, max_episode_steps=horizon)
         except gym.error.Error as e:
             raise EnvError(f"env: cannot make {env!r}: {e}") from None
     if callable(env):
@@ -129,18 +128,19 @@ def rollout(
     env.action_space.seed(int(space_ss.generate_state(1)[0]))
     reset_seed: int | None = int(env_ss.generate_state(1)[0])
 
-    discrete = isinstance(env.action_space, gym.spaces.Discrete)
-    obs_dim = env.observation_space.shape[0]
+    space = env.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    obs_dim = int(np.prod(env.observation_space.shape or (1,)))
     capacity = n_probes + horizon
     obs_buf = np.empty((capacity, obs_dim))
-    act_buf = (
-        np.empty(capacity, dtype=np.int64)
-        if discrete
-        else np.empty((capacity, env.action_space.shape[0]))
-    )
     rew_buf = np.empty(capacity)
-    low = None if discrete else np.asarray(env.action_space.low, dtype=np.float64)
-    high = None if discrete else np.asarray(env.action_space.high, dtype=np.float64)
+    if isinstance(space, gym.spaces.Box):
+        act_buf: NDArray[Any] = np.empty((capacity, space.shape[0]))
+        low = np.asarray(space.low, dtype=np.float64)
+        high = np.asarray(space.high, dtype=np.float64)
+    else:
+        act_buf = np.empty(capacity, dtype=np.int64)
+        low = high = np.zeros(0)  # unused: discrete actions are not clipped
     lengths: list[int] = []
     terminated_flags: list[bool] = []
     alphas: list[float] = []
@@ -233,6 +233,10 @@ class Sampler:
         self.n_workers = workers
         self.calls: dict[int, int] = {}
         self.last_stats: list[RolloutStats] = []
+        # Wall time inside sample(), and the part of it the workers spent in env.step (the
+        # mean over the workers of each call): what a run's time splits into.
+        self.sample_seconds = 0.0
+        self.env_step_seconds = 0.0
         self._policy = policy
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
@@ -240,9 +244,8 @@ class Sampler:
         if workers == 0:
             self._local_env = make_env(env, horizon)
             return
-        ctx = mp.get_context(
-            "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-        )
+        method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+        ctx: Any = mp.get_context(method)  # type: ignore[assignment]
         for _ in range(workers):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker_main, args=(child, env, horizon, policy), daemon=True)
@@ -279,6 +282,7 @@ class Sampler:
         """
         if n_probes < 1:
             raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
+        started = time.perf_counter()
         call = self.calls.get(stream, 0)
         shares = [n_probes // max(self.n_workers, 1)] * max(self.n_workers, 1)
         for w in range(n_probes % max(self.n_workers, 1)):
@@ -299,6 +303,8 @@ class Sampler:
             results = [self._receive(self._conns[w]) for w in active]
         self.calls[stream] = call + 1
         self.last_stats = [stats for _, stats in results]
+        self.sample_seconds += time.perf_counter() - started
+        self.env_step_seconds += sum(s.env_step_seconds for s in self.last_stats) / len(shares)
         return Batch.concatenate([batch for batch, _ in results])
 
     def close(self) -> None:

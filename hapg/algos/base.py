@@ -83,6 +83,9 @@ class Algorithm:
         self.sampler_calls: dict[int, int] = {}
         self.logger: Logger | None = None
         self.last_log: dict[str, Any] = {}  # the latest iteration's logged values, for callbacks
+        # Where the last learn() call's time went: its wall time, the time inside the sampler,
+        # and the workers' mean time inside env.step.
+        self.timings: dict[str, float] = {}
         self._csv_rows = 0
         self._init_algo_state()
 
@@ -143,6 +146,7 @@ class Algorithm:
         logger = Logger(self.run_dir, self.verbose, keep_rows=self._csv_rows, write=self._print)
         self.logger = logger
         bar = self._make_progress_bar(total)
+        learn_started = time.perf_counter()
         started = time.perf_counter() - self.elapsed_seconds
         steps_at_start = self.num_timesteps
         sampler = Sampler(
@@ -180,6 +184,11 @@ class Algorithm:
                 self.save(self.run_dir / CHECKPOINT_NAME)
             raise
         finally:
+            self.timings = {
+                "wall_seconds": time.perf_counter() - learn_started,
+                "sample_seconds": sampler.sample_seconds,
+                "env_step_seconds": sampler.env_step_seconds,
+            }
             sampler.close()
             if bar is not None:
                 bar.close()

@@ -18,7 +18,7 @@ in scale and trend with the paper's, not equal to them. The time limit is the pr
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 class ContinuousCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     """Balance a pole on a cart by pushing the cart with a continuous force."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (Gymnasium declares it per class)
 
     gravity = 9.8
     cart_mass = 1.0
