@@ -33,13 +33,17 @@ class LinearFeatureBaseline:
         """b for every step of ``batch``, shape (N,); zeros before the first fit."""
         if self.weights is None:
             return np.zeros(batch.n_steps)
-        return linear_features(batch.obs, batch.step_index) @ self.weights
+        return np.einsum("ni,i->n", linear_features(batch.obs, batch.step_index), self.weights)
 
     def fit(self, batch: Batch, targets: NDArray[np.float64]) -> None:
         """Ridge-fit the weights to ``targets`` (one per step of ``batch``)."""
         features = linear_features(batch.obs, batch.step_index)
-        gram = features.T @ features
-        rhs = features.T @ targets
+        # einsum's own loops rather than BLAS: a multithreaded OpenBLAS call leaves its threads
+        # spinning for a while afterwards, taking the cores from the sampler's workers just as
+        # the next batch starts (benchmarks/bench_sampling.py saw the main process burn 47 % of
+        # a core that way). The products are small (N × 38² for Walker2d), so one core suffices.
+        gram = np.einsum("ni,nj->ij", features, features)
+        rhs = np.einsum("ni,n->i", features, targets)
         reg = self.reg_coeff
         for _ in range(5):
             weights = np.asarray(

@@ -99,7 +99,7 @@ def describe_env(env: gym.Env, horizon: int | None) -> EnvInfo:
 class RolloutStats:
     """Where a worker's time went during one call."""
 
-    env_step_seconds: float = 0.0
+    env_seconds: float = 0.0  # inside env.step and env.reset
     total_seconds: float = 0.0
 
 
@@ -144,7 +144,7 @@ def rollout(
     lengths: list[int] = []
     terminated_flags: list[bool] = []
     alphas: list[float] = []
-    step_seconds = 0.0
+    env_seconds = 0.0  # inside env.step and env.reset: the simulator's share of the time
     policy.set_params(theta)
     n = 0
     while n < n_probes:
@@ -152,7 +152,9 @@ def rollout(
             alpha = float(alpha_rng.random())
             alphas.append(alpha)
             policy.set_params(theta + alpha * direction)
+        t0 = time.perf_counter()
         obs, _ = env.reset(seed=reset_seed)
+        env_seconds += time.perf_counter() - t0
         reset_seed = None  # later resets continue the env's own stream, as Gymnasium intends
         ended_by_termination = False
         for h in range(horizon):
@@ -162,7 +164,7 @@ def rollout(
             env_action = action if discrete else np.minimum(np.maximum(action, low), high)
             t0 = time.perf_counter()
             obs, reward, terminated, truncated, _ = env.step(env_action)
-            step_seconds += time.perf_counter() - t0
+            env_seconds += time.perf_counter() - t0
             rew_buf[n + h] = reward
             if terminated or truncated:
                 ended_by_termination = bool(terminated)
@@ -179,7 +181,7 @@ def rollout(
         terminated=np.array(terminated_flags, dtype=bool),
         alphas=np.array(alphas) if direction is not None else None,
     )
-    return batch, RolloutStats(step_seconds, time.perf_counter() - started)
+    return batch, RolloutStats(env_seconds, time.perf_counter() - started)
 
 
 def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy) -> None:
@@ -233,10 +235,10 @@ class Sampler:
         self.n_workers = workers
         self.calls: dict[int, int] = {}
         self.last_stats: list[RolloutStats] = []
-        # Wall time inside sample(), and the part of it the workers spent in env.step (the
-        # mean over the workers of each call): what a run's time splits into.
+        # Wall time inside sample(), and the part of it the workers spent in env.step and
+        # env.reset (the mean over the workers of each call): what a run's time splits into.
         self.sample_seconds = 0.0
-        self.env_step_seconds = 0.0
+        self.env_seconds = 0.0
         self._policy = policy
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
@@ -304,7 +306,7 @@ class Sampler:
         self.calls[stream] = call + 1
         self.last_stats = [stats for _, stats in results]
         self.sample_seconds += time.perf_counter() - started
-        self.env_step_seconds += sum(s.env_step_seconds for s in self.last_stats) / len(shares)
+        self.env_seconds += sum(s.env_seconds for s in self.last_stats) / len(shares)
         return Batch.concatenate([batch for batch, _ in results])
 
     def close(self) -> None:

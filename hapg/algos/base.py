@@ -84,7 +84,7 @@ class Algorithm:
         self.logger: Logger | None = None
         self.last_log: dict[str, Any] = {}  # the latest iteration's logged values, for callbacks
         # Where the last learn() call's time went: its wall time, the time inside the sampler,
-        # and the workers' mean time inside env.step.
+        # and the workers' mean time inside env.step and env.reset.
         self.timings: dict[str, float] = {}
         self._csv_rows = 0
         self._init_algo_state()
@@ -187,7 +187,7 @@ class Algorithm:
             self.timings = {
                 "wall_seconds": time.perf_counter() - learn_started,
                 "sample_seconds": sampler.sample_seconds,
-                "env_step_seconds": sampler.env_step_seconds,
+                "env_seconds": sampler.env_seconds,
             }
             sampler.close()
             if bar is not None:
