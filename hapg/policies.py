@@ -169,6 +169,24 @@ class GaussianMLPPolicy(_MLPPolicy):
         """
         return self._core.sample(_as_array(obs), rng)
 
+    def sample_into(
+        self,
+        obs: NDArray[np.float64],
+        rng: np.random.Generator,
+        out: NDArray[np.float64],
+        low: NDArray[np.float64],
+        high: NDArray[np.float64],
+    ) -> FloatArray:
+        """The sampler's step, in one call: the action :meth:`sample` would draw for one
+        observation is written to ``out`` (a writable float64 ``(act_dim,)`` array), and
+        returned clipped to ``[low, high]`` for the env.
+
+        One call instead of sample, a row write and two clipping ufuncs saves about 2 µs per
+        env step (``benchmarks/bench_sampling.py`` measured the loop at 8 µs per step around a
+        150 µs Walker2d step).
+        """
+        return self._core.sample_into(obs, rng, out, low, high)
+
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.act_dim, self.hidden_sizes)
 

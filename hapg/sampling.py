@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from hapg.batch import Batch
 from hapg.estimators import Policy
+from hapg.policies import GaussianMLPPolicy
 
 EnvSource = str | Callable[[], gym.Env]
 
@@ -129,11 +130,11 @@ def rollout(
     reset_seed: int | None = int(env_ss.generate_state(1)[0])
 
     space = env.action_space
-    discrete = isinstance(space, gym.spaces.Discrete)
     obs_dim = int(np.prod(env.observation_space.shape or (1,)))
     capacity = n_probes + horizon
     obs_buf = np.empty((capacity, obs_dim))
     rew_buf = np.empty(capacity)
+    gaussian = policy if isinstance(policy, GaussianMLPPolicy) else None
     if isinstance(space, gym.spaces.Box):
         act_buf: NDArray[Any] = np.empty((capacity, space.shape[0]))
         low = np.asarray(space.low, dtype=np.float64)
@@ -159,9 +160,14 @@ def rollout(
         ended_by_termination = False
         for h in range(horizon):
             obs_buf[n + h] = obs
-            action = policy.sample(obs_buf[n + h], noise_rng)
-            act_buf[n + h] = action
-            env_action = action if discrete else np.minimum(np.maximum(action, low), high)
+            if (
+                gaussian is not None
+            ):  # the unclipped action goes to the batch, the clipped one to the env
+                env_action = gaussian.sample_into(
+                    obs_buf[n + h], noise_rng, act_buf[n + h], low, high
+                )
+            else:
+                env_action = act_buf[n + h] = policy.sample(obs_buf[n + h], noise_rng)
             t0 = time.perf_counter()
             obs, reward, terminated, truncated, _ = env.step(env_action)
             env_seconds += time.perf_counter() - t0

@@ -406,3 +406,35 @@ def test_previous_parameters_survive_a_rejected_update() -> None:
     with pytest.raises(ValueError):
         policy.set_params(np.full(policy.num_params, np.inf))
     assert np.array_equal(policy.get_params(), before)
+
+
+def test_sample_into_matches_sample_and_clips():
+    policy = GaussianMLPPolicy(3, 2, (5,), init_std=3.0, seed=1)
+    obs = np.array([0.3, -1.0, 2.0])
+    low, high = np.array([-1.0, -0.5]), np.array([1.0, 0.5])
+    out = np.zeros((4, 2))
+    for row in range(4):
+        expected = policy.sample(obs, np.random.default_rng(row))
+        clipped = policy.sample_into(obs, np.random.default_rng(row), out[row], low, high)
+        np.testing.assert_array_equal(out[row], expected)  # the same draw, to the bit
+        np.testing.assert_array_equal(clipped, np.minimum(np.maximum(expected, low), high))
+
+
+def test_sample_into_rejects_bad_arguments():
+    policy = GaussianMLPPolicy(3, 2, (), seed=0)
+    obs, rng, out = np.zeros(3), np.random.default_rng(0), np.zeros(2)
+    low, high = -np.ones(2), np.ones(2)
+    with pytest.raises(ValueError, match="out: expected shape"):
+        policy.sample_into(obs, rng, np.zeros(3), low, high)
+    with pytest.raises(ValueError, match="out: expected a numpy array of dtype float64"):
+        policy.sample_into(obs, rng, np.zeros(2, dtype=np.float32), low, high)
+    frozen = np.zeros(2)
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="out: expected a writable array"):
+        policy.sample_into(obs, rng, frozen, low, high)
+    with pytest.raises(ValueError, match="low: expected shape"):
+        policy.sample_into(obs, rng, out, -np.ones(3), high)
+    with pytest.raises(ValueError, match="obs: expected one observation"):
+        policy.sample_into(np.zeros((2, 3)), rng, out, low, high)
+    with pytest.raises(ValueError, match="rng"):
+        policy.sample_into(obs, 0, out, low, high)

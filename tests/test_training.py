@@ -14,7 +14,12 @@ import hapg
 from hapg.checkpoint import load_checkpoint
 from hapg.presets import DEFAULT_CHANGES, TABLE_1
 
-TIME_COLUMNS = {"time/fps", "time/time_elapsed"}  # wall-clock values; everything else is exact
+TIME_COLUMNS = {
+    "time/fps",
+    "time/time_elapsed",
+    "time/sample_seconds",
+    "time/env_seconds",
+}  # wall-clock values; everything else is exact
 
 
 def _rows(run_dir: Path) -> list[dict[str, str]]:

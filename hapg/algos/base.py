@@ -160,6 +160,7 @@ class Algorithm:
         try:
             while self.num_timesteps < total:
                 snapshot = self._get_state()
+                before = (sampler.sample_seconds, sampler.env_seconds)
                 try:
                     batch = self._iteration(sampler, logger)
                 except BaseException:
@@ -170,6 +171,9 @@ class Algorithm:
                 self.sampler_calls = dict(sampler.calls)
                 self.elapsed_seconds = time.perf_counter() - started
                 self._record_common(logger, batch, steps_at_start)
+                # This iteration's time in the sampler, and the workers' mean time in the env.
+                logger.record("time/sample_seconds", sampler.sample_seconds - before[0])
+                logger.record("time/env_seconds", sampler.env_seconds - before[1])
                 self.last_log = dict(logger.values)
                 logger.dump(self.num_timesteps, show=self.iteration % self.log_interval == 0)
                 self._csv_rows = logger.rows_written

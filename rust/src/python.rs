@@ -378,6 +378,60 @@ policy_methods!(GaussianMLP, {
             self.actions_out(py, actions, shape[0], single)
         })
     }
+
+    /// The sampler's step: draws an action for one observation exactly as `sample` does,
+    /// writes it to `out` (a writable float64 `(act_dim,)` array, such as a row of the batch
+    /// buffer), and returns a new array holding it clipped to `[low, high]` for the env.
+    fn sample_into<'py>(
+        &self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
+        rng: &Bound<'py, PyAny>,
+        out: &Bound<'py, PyAny>,
+        low: &Bound<'py, PyAny>,
+        high: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let k = self.act_dim;
+        let bound = |arg: &str, b: &Bound<'py, PyAny>| -> PyResult<Vec<f64>> {
+            let (array, shape) = array_arg::<f64>(arg, "float64", b)?;
+            if shape != [k] {
+                return Err(PyValueError::new_err(format!(
+                    "{arg}: expected shape ({k},), got {shape:?}"
+                )));
+            }
+            Ok(c_order(&readonly(arg, &array)?).into_owned())
+        };
+        let (low, high) = (bound("low", low)?, bound("high", high)?);
+        let (out_array, out_shape) = array_arg::<f64>("out", "float64", out)?;
+        if out_shape != [k] {
+            return Err(PyValueError::new_err(format!(
+                "out: expected shape ({k},), got {out_shape:?}"
+            )));
+        }
+        let action = with_f64!("obs", obs, |o| {
+            if o.shape.len() != 1 {
+                return Err(PyValueError::new_err(format!(
+                    "obs: expected one observation of shape ({},), got {:?}",
+                    self.policy.obs_dim(),
+                    o.shape
+                )));
+            }
+            let (shape, _) = obs_shape(&o.shape);
+            with_bit_generator(rng, |uniform| {
+                self.policy.sample(&self.theta, &o.data, &shape, uniform)
+            })??
+        });
+        let mut writable = out_array.try_readwrite().map_err(|_| {
+            PyValueError::new_err("out: expected a writable array that nothing else borrows")
+        })?;
+        let mut view = writable.as_array_mut();
+        let mut clipped = Vec::with_capacity(k);
+        for (i, a) in action.iter().enumerate() {
+            view[i] = *a;
+            clipped.push(a.max(low[i]).min(high[i]));
+        }
+        Ok(clipped.into_pyarray(py))
+    }
 });
 
 impl GaussianMLP {
