@@ -17,9 +17,14 @@ from hapg.checkpoint import load_checkpoint
 QUICK = ["--no-progress", "--workers", "0", "--set", "m0=500", "--set", "m=100"]
 
 
+# The installed console script, as a user runs it. (``python -m hapg`` from the checkout's root
+# would import the source tree, which holds no built extension, instead of the installed package.)
+HAPG = str(Path(sys.executable).parent / "hapg")
+
+
 def hapg_cli(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "hapg", *map(str, args)],
+        [HAPG, *map(str, args)],
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -36,7 +41,7 @@ def assert_one_line_error(result: subprocess.CompletedProcess[str], *needles: st
 
 
 def test_console_script_is_installed():
-    assert (Path(sys.executable).parent / "hapg").exists()
+    assert Path(HAPG).exists()
 
 
 def test_train_then_evaluate(tmp_path):
@@ -123,7 +128,7 @@ def test_bad_flag_is_a_usage_error():
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hapg", "train", "--total-steps", "100000000", "--out", str(run),
+        [HAPG, "train", "--total-steps", "100000000", "--out", str(run),
          "--no-progress", "--workers", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import json
 import platform
+import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, ClassVar
@@ -166,21 +169,28 @@ class Algorithm:
                 except BaseException:
                     self._set_state(snapshot)  # nothing of an unfinished iteration survives
                     raise
-                self.iteration += 1
-                self.num_timesteps += batch.n_steps
-                self.sampler_calls = dict(sampler.calls)
-                self.elapsed_seconds = time.perf_counter() - started
-                self._record_common(logger, batch, steps_at_start)
-                # This iteration's time in the sampler, and the workers' mean time in the env.
-                logger.record("time/sample_seconds", sampler.sample_seconds - before[0])
-                logger.record("time/env_seconds", sampler.env_seconds - before[1])
-                self.last_log = dict(logger.values)
-                logger.dump(self.num_timesteps, show=self.iteration % self.log_interval == 0)
-                self._csv_rows = logger.rows_written
-                if bar is not None:
-                    bar.update(batch.n_steps)
-                if self.run_dir is not None and self.iteration % self.config.checkpoint_every == 0:
-                    self.save(self.run_dir / CHECKPOINT_NAME)
+                # The counters, the CSV row and the checkpoint of a finished iteration go
+                # together: a Ctrl-C in between would save a checkpoint that disagrees with
+                # progress.csv, so it is held until they are all written.
+                with _sigint_deferred():
+                    self.iteration += 1
+                    self.num_timesteps += batch.n_steps
+                    self.sampler_calls = dict(sampler.calls)
+                    self.elapsed_seconds = time.perf_counter() - started
+                    self._record_common(logger, batch, steps_at_start)
+                    # This iteration's time in the sampler, and the workers' mean time in the env.
+                    logger.record("time/sample_seconds", sampler.sample_seconds - before[0])
+                    logger.record("time/env_seconds", sampler.env_seconds - before[1])
+                    self.last_log = dict(logger.values)
+                    logger.dump(self.num_timesteps, show=self.iteration % self.log_interval == 0)
+                    self._csv_rows = logger.rows_written
+                    if bar is not None:
+                        bar.update(batch.n_steps)
+                    if (
+                        self.run_dir is not None
+                        and self.iteration % self.config.checkpoint_every == 0
+                    ):
+                        self.save(self.run_dir / CHECKPOINT_NAME)
                 if callback is not None and callback(self) is False:
                     break
         except (KeyboardInterrupt, TrainingError):
@@ -341,6 +351,28 @@ class Algorithm:
         finally:
             env.close()
         return float(np.mean(totals)), float(np.std(totals))
+
+
+@contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block, and raise it when the block ends.
+
+    Signal handlers can only be set from the main thread; elsewhere the block runs as is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught and previous is not signal.SIG_IGN:
+        if callable(previous):
+            previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+        else:
+            raise KeyboardInterrupt
 
 
 def _video_env(config: RunConfig, folder: Path) -> Any:
