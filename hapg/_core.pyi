@@ -41,6 +41,16 @@ class GaussianMLP:
     def hapg_terms(
         self, obs: Any, actions: Any, weights: Any, lengths: Any, v: Any
     ) -> tuple[_F64, _F64]: ...
+    def hapg_correction(
+        self,
+        obs: Any,
+        actions: Any,
+        weights: Any,
+        lengths: Any,
+        theta_prev: Any,
+        v: Any,
+        alphas: Any,
+    ) -> _F64: ...
     def mode(self, obs: Any) -> _F64: ...
     def sample(self, obs: Any, rng: np.random.Generator) -> _F64: ...
     def sample_into(
@@ -66,6 +76,16 @@ class CategoricalMLP:
     def hapg_terms(
         self, obs: Any, actions: Any, weights: Any, lengths: Any, v: Any
     ) -> tuple[_F64, _F64]: ...
+    def hapg_correction(
+        self,
+        obs: Any,
+        actions: Any,
+        weights: Any,
+        lengths: Any,
+        theta_prev: Any,
+        v: Any,
+        alphas: Any,
+    ) -> _F64: ...
     def probs(self, obs: Any) -> _F64: ...
     def mode(self, obs: Any) -> Any: ...
     def sample(self, obs: Any, rng: np.random.Generator) -> Any: ...

@@ -36,26 +36,12 @@ def hapg_correction(
     """(1/n) Σ_j Δ(θ_prev + a_j v; τ_j, v), eq. (15), with v = ``direction``.
 
     Trajectory j is evaluated at its own θ(a_j), the point it was sampled at
-    (``batch.alphas[j]``), so each (a_j, τ_j) is one of the paper's tuples. The policy's θ is
-    restored before returning.
+    (``batch.alphas[j]``), so each (a_j, τ_j) is one of the paper's tuples. The policy's own θ
+    is not used.
     """
     if batch.alphas is None:
         raise ValueError("batch: the HAPG correction needs each trajectory's alpha")
-    theta_now = policy.get_params()
-    total = np.zeros(policy.num_params)
-    try:
-        starts = batch.starts.tolist()  # once: Batch.trajectory(j) would recompute them per call
-        for j, alpha in enumerate(batch.alphas.tolist()):
-            rows = slice(starts[j], starts[j] + int(batch.lengths[j]))
-            policy.set_params(theta_prev + alpha * direction)
-            _, delta = policy.hapg_terms(
-                batch.obs[rows],
-                batch.actions[rows],
-                weights[rows],
-                batch.lengths[j : j + 1],
-                direction,
-            )
-            total += delta
-    finally:
-        policy.set_params(theta_now)
+    total = policy.hapg_correction(
+        batch.obs, batch.actions, weights, batch.lengths, theta_prev, direction, batch.alphas
+    )
     return total / batch.n_trajectories

@@ -108,6 +108,34 @@ class _MLPPolicy:
             _as_array(v),
         )
 
+    def hapg_correction(
+        self,
+        obs: ArrayLike,
+        actions: ArrayLike,
+        weights: ArrayLike,
+        lengths: ArrayLike,
+        theta_prev: ArrayLike,
+        v: ArrayLike,
+        alphas: ArrayLike,
+    ) -> FloatArray:
+        """``Σ_τ Δ(θ_prev + a_τ v; τ, v)``: the HAPG correction with each trajectory at its own θ.
+
+        Trajectory τ (of ``lengths``) is evaluated at θ(a_τ) = ``theta_prev + alphas[τ] * v``,
+        the point HAPG sampled it at (eq. 15 with the paper's tuples (a, τ(a))). The policy's
+        own θ is neither used nor changed. Equal, up to rounding, to calling
+        :meth:`hapg_terms` on each trajectory after ``set_params(theta_prev + alphas[τ] * v)``
+        and adding the deltas, in one call that spreads the trajectories over the threads.
+        """
+        return self._core.hapg_correction(
+            _as_array(obs),
+            _as_array(actions),
+            _as_array(weights),
+            _as_array(lengths),
+            _as_array(theta_prev),
+            _as_array(v),
+            _as_array(alphas),
+        )
+
     def __getstate__(self) -> dict[str, Any]:
         return {"args": self._init_args(), "params": self.get_params()}
 

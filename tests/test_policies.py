@@ -199,6 +199,72 @@ def test_hapg_terms_on_batches_of_several_chunks(lengths: list[int], kind: str) 
     assert np.linalg.norm(delta - expected) <= 1e-11 * scale
 
 
+def correction_loop(case: Case, theta_prev, v, alphas, lengths):
+    """Σ_τ Δ(θ_prev + a_τ v; τ, v) from one hapg_terms call per trajectory, and Σ_τ |Δ_τ|."""
+    total, magnitude = np.zeros(len(v)), np.zeros(len(v))
+    start = 0
+    for alpha, length in zip(alphas, lengths, strict=True):
+        rows = slice(start, start + length)
+        policy = case.at(theta_prev + alpha * v)
+        _, delta = policy.hapg_terms(
+            case.obs[rows], case.actions[rows], case.weights[rows], np.array([length]), v
+        )
+        total += delta
+        magnitude += np.abs(delta)
+        start += length
+    return total, magnitude
+
+
+def check_correction(case: Case, lengths: np.ndarray, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    alphas = rng.uniform(0.0, 1.0, size=len(lengths))
+    theta_prev = case.theta - 0.1 * case.v
+    before = case.policy.get_params()
+    result = case.policy.hapg_correction(
+        case.obs, case.actions, case.weights, lengths, theta_prev, case.v, alphas
+    )
+    assert case.policy.get_params().tobytes() == before.tobytes()  # its own θ is not used
+    expected, magnitude = correction_loop(case, theta_prev, case.v, alphas, lengths)
+    # Each trajectory's Δ is computed from the same bits as by the loop (θ(a) is formed the
+    # same way, and a one-trajectory hapg_terms call is the same computation), so the two
+    # differ only in the order of the additions over trajectories: a sum of n terms in any
+    # order is within (n − 1)·ε·Σ|terms| of the exact one (Higham, §4.2), hence 2n·ε between
+    # two orders.
+    bound = 2 * len(lengths) * EPS * magnitude
+    assert np.all(np.abs(result - expected) <= bound), np.max(np.abs(result - expected) - bound)
+
+
+@given(cases(), st.integers(0, 2**32 - 1))
+def test_hapg_correction_evaluates_each_trajectory_at_its_own_theta(case: Case, seed: int) -> None:
+    check_correction(case, case.lengths, seed)
+
+
+@pytest.mark.parametrize(
+    "lengths",
+    [[5, 2 * CHUNK + 9, 3], [*[CHUNK // 3] * 70, 2 * CHUNK + 1], [1] * 40],
+    ids=["long-between-short", "more-trajectories-than-groups", "one-step"],
+)
+def test_hapg_correction_on_long_and_many_trajectories(lengths: list[int]) -> None:
+    n = sum(lengths)
+    check_correction(Case("gaussian", 4, 3, [6], n, seed=n), np.array(lengths), seed=n)
+
+
+def test_hapg_correction_does_not_depend_on_thread_count() -> None:
+    case = Case("gaussian", 6, 3, [16, 8], 3 * CHUNK + 5, seed=7)
+    lengths = split_lengths(np.random.default_rng(1), case.n, 20)  # more than 16 groups' worth
+    alphas = np.random.default_rng(2).uniform(size=len(lengths))
+    args = (case.obs, case.actions, case.weights, lengths, case.theta, case.v, alphas)
+    before = hapg.num_threads()
+    try:
+        hapg.set_num_threads(1)
+        one = case.policy.hapg_correction(*args)
+        hapg.set_num_threads(2)
+        two = case.policy.hapg_correction(*args)
+    finally:
+        hapg.set_num_threads(before)
+    assert one.tobytes() == two.tobytes()
+
+
 @given(cases(kinds=("categorical",)))
 def test_categorical_probabilities_sum_to_one(case: Case) -> None:
     probs = case.policy.probs(case.obs)
@@ -313,6 +379,7 @@ OBS = np.zeros((2, 3))
 ACT = np.zeros((2, 2))
 W = np.ones(2)
 V = np.zeros(GAUSS.num_params)
+LENGTHS = np.array([2], dtype=np.int64)
 LEN = np.array([2], dtype=np.int64)
 
 
@@ -345,6 +412,22 @@ LEN = np.array([2], dtype=np.int64)
         (
             lambda: GAUSS.hapg_terms(OBS, ACT, W, np.array([2.0]), V),
             "lengths: expected a numpy array of dtype int64",
+        ),
+        (
+            lambda: GAUSS.hapg_correction(OBS, ACT, W, LENGTHS, V, V, np.array([0.5, 0.5])),
+            r"alphas: expected shape \(1,\) \(one per trajectory\), got \(2,\)",
+        ),
+        (
+            lambda: GAUSS.hapg_correction(OBS, ACT, W, LENGTHS, V, V, np.array([np.nan])),
+            "alphas: entries must be finite",
+        ),
+        (
+            lambda: GAUSS.hapg_correction(OBS, ACT, W, LENGTHS, V[:-1], V, np.array([0.5])),
+            "theta_prev: expected shape",
+        ),
+        (
+            lambda: GAUSS.hapg_correction(OBS, ACT, W, LENGTHS, V, V + 1e10, np.array([1e300])),
+            r"theta_prev \+ alpha \* v: entries must be finite",
         ),
         (lambda: GAUSS.set_params(V[:-1]), "theta: expected shape"),
         (

@@ -14,7 +14,7 @@
 
 use crate::error::{check_finite, shape_str, Error, Result};
 use crate::mlp::{Mlp, ValueSink};
-use crate::parallel::{fold_chunks, map_chunks, sum_over_chunks};
+use crate::parallel::{fold_chunks, fold_items, map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
 use std::ops::Range;
 
@@ -356,12 +356,93 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         check_lengths(lengths, n)?;
-        // starts[τ]..starts[τ + 1] are trajectory τ's rows.
-        let mut starts = Vec::with_capacity(lengths.len() + 1);
-        starts.push(0);
-        for &len in lengths {
-            starts.push(starts[starts.len() - 1] + len as usize);
+        let starts = trajectory_starts(lengths);
+        Ok(self.terms(theta, v, obs, n, actions, weights, &starts))
+    }
+
+    /// `Σ_τ Δ(θ_prev + a_τ v; τ, v)` of eq. (15): each trajectory τ is evaluated at its own
+    /// point θ(a_τ) on the segment from `theta_prev` along `v`, the point it was sampled at, so
+    /// that each (a_τ, τ) is one of the paper's tuples. `alphas` has one a_τ per trajectory.
+    ///
+    /// The trajectories are cut into at most [`crate::parallel::MAX_GROUPS`] groups of consecutive trajectories,
+    /// by their count alone; each group adds its trajectories' Δ in order, and the groups are
+    /// added in order, so the result has the same bits whatever the thread count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn hapg_correction(
+        &self,
+        theta_prev: &[f64],
+        v: &[f64],
+        alphas: &[f64],
+        obs: &[f64],
+        obs_shape: &[usize],
+        actions: &[H::Action],
+        weights: &[f64],
+        weights_shape: &[usize],
+        lengths: &[i64],
+    ) -> Result<Vec<f64>> {
+        self.check_theta("theta_prev", theta_prev)?;
+        self.check_theta("v", v)?;
+        let n = self.check_obs(obs, obs_shape)?;
+        self.head.check_actions(actions, n)?;
+        Self::check_vector("weights", weights, weights_shape, n)?;
+        check_lengths(lengths, n)?;
+        if alphas.len() != lengths.len() {
+            return Err(Error::Shape {
+                arg: "alphas",
+                expected: format!("({},) (one per trajectory)", lengths.len()),
+                got: format!("({},)", alphas.len()),
+            });
         }
+        check_finite("alphas", alphas)?;
+        let starts = trajectory_starts(lengths);
+        let d = self.num_params();
+        let parts = fold_items(
+            lengths.len(),
+            || Ok(vec![0.0; d]),
+            |total: &mut Result<Vec<f64>>, tau| {
+                let Ok(sum) = total else { return };
+                let theta: Vec<f64> = theta_prev
+                    .iter()
+                    .zip(v)
+                    .map(|(t, vi)| t + alphas[tau] * vi)
+                    .collect();
+                if let Err(e) = check_finite("theta_prev + alpha * v", &theta) {
+                    *total = Err(e);
+                    return;
+                }
+                let rows = starts[tau]..starts[tau + 1];
+                let (_, delta) = self.terms(
+                    &theta,
+                    v,
+                    self.rows(obs, &rows),
+                    rows.len(),
+                    self.acts(actions, &rows),
+                    &weights[rows.clone()],
+                    &[0, rows.len()],
+                );
+                add_into(sum, &delta);
+            },
+        );
+        let mut parts = parts.into_iter();
+        let mut total = parts.next().expect("every batch has at least one group")?;
+        for part in parts {
+            add_into(&mut total, &part?);
+        }
+        Ok(total)
+    }
+
+    /// `(g, δ)` of [`Policy::hapg_terms`] on checked input; `starts` bounds the trajectories.
+    #[allow(clippy::too_many_arguments)]
+    fn terms(
+        &self,
+        theta: &[f64],
+        v: &[f64],
+        obs: &[f64],
+        n: usize,
+        actions: &[H::Action],
+        weights: &[f64],
+        starts: &[usize],
+    ) -> (Vec<f64>, Vec<f64>) {
         let batch = Batch {
             theta,
             v,
@@ -371,7 +452,7 @@ impl<H: Head> Policy<H> {
         let parts = fold_chunks(
             n,
             || TermsPart::new(self.num_params()),
-            |part, r| self.hapg_terms_chunk(&batch, weights, &starts, r, part),
+            |part, r| self.hapg_terms_chunk(&batch, weights, starts, r, part),
         );
         // Add up the groups in order, settling the trajectories that crossed group borders.
         let mut parts = parts.into_iter();
@@ -395,7 +476,7 @@ impl<H: Head> Policy<H> {
         if let Some(last) = total.open.pop() {
             total.settle(last);
         }
-        Ok((total.g, total.delta))
+        (total.g, total.delta)
     }
 
     /// One chunk of [`Policy::hapg_terms`]: adds its share into `part`.
@@ -670,6 +751,16 @@ impl TermsPart {
 
 fn add_into(total: &mut [f64], part: &[f64]) {
     total.iter_mut().zip(part).for_each(|(t, p)| *t += p);
+}
+
+/// `starts[τ]..starts[τ + 1]` are trajectory τ's rows (lengths already checked).
+fn trajectory_starts(lengths: &[i64]) -> Vec<usize> {
+    let mut starts = Vec::with_capacity(lengths.len() + 1);
+    starts.push(0);
+    for &len in lengths {
+        starts.push(starts[starts.len() - 1] + len as usize);
+    }
+    starts
 }
 
 /// Checks that every trajectory length is positive and that they add up to `n`.

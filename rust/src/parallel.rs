@@ -91,6 +91,31 @@ pub fn fold_chunks<S: Send>(
     }
 }
 
+/// Runs `step` on every item of `0..n` (a batch's trajectories, say), group by group: the items
+/// are cut into at most [`MAX_GROUPS`] groups of consecutive items, by `n` alone, and each group
+/// starts from `init()` and visits its items in order. Returns the groups' states in order.
+pub fn fold_items<S: Send>(
+    n: usize,
+    init: impl Fn() -> S + Sync,
+    step: impl Fn(&mut S, usize) + Sync,
+) -> Vec<S> {
+    let per_group = n.div_ceil(MAX_GROUPS).max(1);
+    let groups: Vec<Range<usize>> = (0..n.div_ceil(per_group).max(1))
+        .map(|g| g * per_group..((g + 1) * per_group).min(n))
+        .collect();
+    let run_group = |items: &Range<usize>| {
+        let mut state = init();
+        items.clone().for_each(|i| step(&mut state, i));
+        state
+    };
+    match pool() {
+        Some(pool) if groups.len() > 1 => {
+            pool.install(|| groups.par_iter().map(run_group).collect())
+        }
+        _ => groups.iter().map(run_group).collect(),
+    }
+}
+
 /// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`
 /// zeros. The sum is taken per group of consecutive chunks, then over groups in order.
 pub fn sum_over_chunks(

@@ -288,6 +288,48 @@ macro_rules! policy_methods {
                 })))
             }
 
+            /// Σ_τ Δ(θ_prev + a_τ v; τ, v) of eq. (15), each trajectory at its own θ(a_τ); the
+            /// policy's own θ is not used.
+            #[allow(clippy::too_many_arguments)]
+            fn hapg_correction<'py>(
+                &self,
+                py: Python<'py>,
+                obs: &Bound<'py, PyAny>,
+                actions: &Bound<'py, PyAny>,
+                weights: &Bound<'py, PyAny>,
+                lengths: &Bound<'py, PyAny>,
+                theta_prev: &Bound<'py, PyAny>,
+                v: &Bound<'py, PyAny>,
+                alphas: &Bound<'py, PyAny>,
+            ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+                let (lengths, lengths_shape) = array_arg::<i64>("lengths", "int64", lengths)?;
+                if lengths_shape.len() != 1 {
+                    return Err(PyValueError::new_err(format!(
+                        "lengths: expected shape (n_traj,), got {}",
+                        crate::error::shape_str(&lengths_shape)
+                    )));
+                }
+                let lengths = readonly("lengths", &lengths)?;
+                let lengths = c_order(&lengths);
+                with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("theta_prev", theta_prev, |tp| with_f64!("v", v, |vv| with_f64!("alphas", alphas, |al| {
+                    let acts = self.read_actions(actions, &o.shape)?;
+                    self.check_vector_shape("theta_prev", &tp.shape)?;
+                    self.check_vector_shape("v", &vv.shape)?;
+                    if al.shape.len() != 1 {
+                        return Err(PyValueError::new_err(format!(
+                            "alphas: expected shape (n_traj,), got {}",
+                            crate::error::shape_str(&al.shape)
+                        )));
+                    }
+                    let delta = py.detach(|| {
+                        self.policy.hapg_correction(
+                            &tp.data, &vv.data, &al.data, &o.data, &o.shape, &acts, &w.data, &w.shape, &lengths,
+                        )
+                    })?;
+                    Ok(delta.into_pyarray(py))
+                })))))
+            }
+
             /// Multiply-adds per sample of one forward pass (for FLOP counts).
             #[getter]
             fn macs_per_sample(&self) -> usize {

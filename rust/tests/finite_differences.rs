@@ -328,3 +328,96 @@ fn bad_input_is_an_error_not_a_panic() {
         .unwrap_err();
     assert!(err.to_string().contains("entry 1 is 4"), "{err}");
 }
+
+/// `hapg_correction` is the sum of one-trajectory `hapg_terms` deltas, each at θ_prev + a_τ v:
+/// every trajectory's Δ comes from the same bits either way, so the two differ only in the
+/// order of the additions over trajectories, at most 2n·ε·Σ|Δ_τ| apart (Higham §4.2). Its
+/// bits do not depend on the thread count.
+#[test]
+fn hapg_correction_evaluates_each_trajectory_at_its_own_theta() {
+    let mut rng = Rng(11);
+    let n = 3 * hapg_core::parallel::CHUNK + 40;
+    let (policy, case) = gaussian_case(&mut rng, &[5], n, 150);
+    let obs_dim = policy.obs_dim();
+    let alphas: Vec<f64> = case
+        .lengths
+        .iter()
+        .map(|_| 0.5 + 0.5 * rng.uniform())
+        .collect();
+    let run = || {
+        policy
+            .hapg_correction(
+                &case.theta,
+                &case.v,
+                &alphas,
+                &case.obs,
+                &[n, obs_dim],
+                &case.actions,
+                &case.weights,
+                &[n],
+                &case.lengths,
+            )
+            .unwrap()
+    };
+    hapg_core::parallel::set_num_threads(1);
+    let one = run();
+    hapg_core::parallel::set_num_threads(2);
+    let two = run();
+    assert_eq!(one, two);
+    let d = policy.num_params();
+    let (mut expected, mut magnitude) = (vec![0.0; d], vec![0.0; d]);
+    let mut start = 0;
+    for (&len, &alpha) in case.lengths.iter().zip(&alphas) {
+        let rows = start..start + len as usize;
+        let at: Vec<f64> = case
+            .theta
+            .iter()
+            .zip(&case.v)
+            .map(|(t, v)| t + alpha * v)
+            .collect();
+        let theta = policy.params("theta", at).unwrap();
+        let (_, delta) = policy
+            .hapg_terms(
+                &theta,
+                &case.obs[rows.start * obs_dim..rows.end * obs_dim],
+                &[rows.len(), obs_dim],
+                &case.actions[rows.start * 2..rows.end * 2],
+                &case.weights[rows.clone()],
+                &[rows.len()],
+                &[len],
+                &case.v,
+            )
+            .unwrap();
+        for i in 0..d {
+            expected[i] += delta[i];
+            magnitude[i] += delta[i].abs();
+        }
+        start = rows.end;
+    }
+    let bound = 2.0 * case.lengths.len() as f64 * f64::EPSILON;
+    for i in 0..d {
+        assert!(
+            (one[i] - expected[i]).abs() <= bound * magnitude[i],
+            "entry {i}: {} vs {}",
+            one[i],
+            expected[i]
+        );
+    }
+    let err = policy
+        .hapg_correction(
+            &case.theta,
+            &case.v,
+            &alphas[1..],
+            &case.obs,
+            &[n, obs_dim],
+            &case.actions,
+            &case.weights,
+            &[n],
+            &case.lengths,
+        )
+        .unwrap_err();
+    assert!(
+        err.to_string().starts_with("alphas: expected shape"),
+        "{err}"
+    );
+}
