@@ -1,0 +1,648 @@
+"""The report of a multi-seed study: figures in the manner of the paper's Figure 1, and tables.
+
+    python -m hapg.report STUDY_DIR [--out OUT_DIR] [--seed 0] [--n-boot 2000]
+
+A study folder holds run folders at any depth, each found by its ``config.json`` and
+``progress.csv`` (what ``hapg train`` writes). Runs are grouped by task (the Table 1 name of
+their env, from :func:`hapg.presets.task_name`, else the env id) and algorithm.
+:func:`write_report` writes, into ``OUT_DIR`` (default ``STUDY_DIR/report``):
+
+- ``figure-<task>.png``: mean episode return against system probes, one line per algorithm
+  (the mean over seeds) with its percentile bootstrap band (90 % by default);
+- ``figure-all.png``: the same for all tasks, one panel each (2 × 3 for the paper's six);
+- ``diagnostics-<task>.png``, when runs log ``diagnostics/cosine``: that column against
+  probes, one line per seed;
+- ``results.md``: a table per task and the aggregate over tasks; its preamble states every
+  convention used.
+
+How the numbers are made (the statistics are in :mod:`hapg.stats`):
+
+- **Budget.** Within a task, every run is cut at the smallest final probe count over all the
+  task's runs (both algorithms), so every number compares runs at equal probes and every
+  seed counts at every probe (a mean over the seeds still running at late probes would favour
+  the seeds that happen to run longest). The curves go on an evenly spaced grid of
+  :data:`GRID_POINTS` from the largest first probe count to that budget, by "last value seen"
+  (:func:`hapg.stats.align` says why not interpolation).
+- **Final return** of a run: the mean of the returns logged in the last 10 % of its probes
+  within the budget (:func:`hapg.stats.final_return`).
+- **AUC** of a run: the mean of its aligned curve over the grid (trapezoid rule divided by the
+  span, :func:`hapg.stats.area_under_curve`), in return units.
+- **Probes to threshold**: the first logged probe count at which a run's return reaches the
+  task's threshold, within the budget. The threshold is ``thresholds[task]`` when given, else
+  the initial return plus :data:`THRESHOLD_FRACTION` (80 %) of the way from it to the best
+  final mean over the algorithms, where the initial return is the mean over the task's runs of
+  the first logged return (the first batch is sampled with the initial policy, which for a
+  given seed is the same for both algorithms). A fraction of the improvement, unlike a
+  fraction of the best return, means the same for tasks whose returns are negative (Reacher)
+  or start high. The table gives the median over seeds with a run that never reached the
+  threshold counted as never (+∞), so the median is a number only when more than half of the
+  seeds reached it, and how many did.
+- **Intervals** are percentile bootstrap intervals over seeds (Efron 1979), and the IQM's is
+  rliable's stratified bootstrap (with one task, the same as the plain one). Each interval has
+  its own random stream, seeded by ``seed`` and the interval's name (task, algorithm,
+  quantity), so adding a task or an algorithm leaves the other intervals unchanged.
+- **Aggregate over tasks**: rliable's probability of improvement P(X > Y) of each pair of
+  algorithms, averaged over the tasks where both ran, with a stratified bootstrap interval.
+  It compares runs only within a task. An IQM over tasks of normalised returns is not given:
+  it needs reference scores per task (rliable uses random and human scores on Atari), and the
+  paper gives none; normalising by the study's own best or initial returns would make each
+  task's scale depend on the algorithms in the study and on their luck.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import re
+import sys
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapg import stats
+from hapg.presets import TABLE_1, task_name
+
+__all__ = [
+    "AlgoResult",
+    "Comparison",
+    "Run",
+    "TaskResult",
+    "find_runs",
+    "metric_rng",
+    "summarise",
+    "write_report",
+]
+
+PROBES = "time/system_probes"
+RETURN = "rollout/ep_rew_mean"
+COSINE = "diagnostics/cosine"
+GRID_POINTS = 200
+"""Points of each task's probe grid (curves, bands and AUC)."""
+FINAL_FRACTION = 0.1
+"""The last fraction of a run's probes whose logged returns make its final return."""
+THRESHOLD_FRACTION = 0.8
+"""The default threshold's fraction of the way from the initial return to the best final mean."""
+COLOURS = {"hapg": "tab:red", "reinforce": "tab:blue"}  # as benchmarks/learning_curves.py
+ALGO_ORDER = ("hapg", "reinforce")
+
+FloatArray = stats.FloatArray
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run folder: its settings and its learning curve (and cosine diagnostics, if logged)."""
+
+    folder: Path
+    env: str
+    algo: str
+    seed: int
+    probes: FloatArray
+    returns: FloatArray
+    cosine: tuple[FloatArray, FloatArray] | None
+    """(probes, cosine) of the rows that log ``diagnostics/cosine``, or None."""
+
+    @property
+    def task(self) -> str:
+        """The Table 1 name of the env, else the env id."""
+        return task_name(self.env) or self.env
+
+
+@dataclass(frozen=True)
+class AlgoResult:
+    """One algorithm on one task: per-seed numbers (in seed order) and their intervals."""
+
+    algo: str
+    runs: tuple[Run, ...]
+    curves: FloatArray
+    """(seeds, grid points): each seed's return on the task's grid."""
+    band: tuple[FloatArray, FloatArray]
+    """Bootstrap interval of the mean curve at each grid point."""
+    final: FloatArray
+    final_ci: tuple[float, float]
+    auc: FloatArray
+    auc_ci: tuple[float, float]
+    iqm_final: float
+    iqm_final_ci: tuple[float, float]
+    to_threshold: tuple[float | None, ...]
+    """Each seed's probes to the task's threshold (None: not reached, or no threshold)."""
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        return tuple(run.seed for run in self.runs)
+
+    @property
+    def median_to_threshold(self) -> float:
+        """The median over seeds with "never" as +∞: finite only if more than half reached."""
+        return float(np.median([math.inf if p is None else p for p in self.to_threshold]))
+
+    @property
+    def reached(self) -> int:
+        return sum(p is not None for p in self.to_threshold)
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """One task: its grid, its threshold and each algorithm's results."""
+
+    task: str
+    envs: tuple[str, ...]
+    grid: FloatArray
+    shortest: Run
+    """The run whose final probe count sets the budget (the grid's end)."""
+    initial_return: float
+    threshold: float | None
+    threshold_note: str
+    algos: dict[str, AlgoResult]
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """rliable's probability of improvement of ``algo`` over ``other`` across ``tasks``."""
+
+    algo: str
+    other: str
+    tasks: tuple[str, ...]
+    value: float
+    ci: tuple[float, float]
+
+
+def metric_rng(seed: int, *keys: str) -> np.random.Generator:
+    """The random stream of one interval: seeded by ``seed`` and the interval's name."""
+    if seed < 0:
+        raise ValueError(f"seed: expected a non-negative int, got {seed}")
+    return np.random.default_rng([seed, zlib.crc32("/".join(keys).encode())])
+
+
+def _number(text: str, path: Path, line: int, column: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{path}: line {line}, {column}: not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{path}: line {line}, {column}: not a finite number: {text!r}")
+    return value
+
+
+def _pairs(
+    rows: list[dict[str | Any, str | Any]], x: str, y: str, path: Path
+) -> tuple[FloatArray, FloatArray]:
+    """(x, y) of the rows where neither cell is empty (line numbers count the header as 1)."""
+    xs, ys = [], []
+    for line, row in enumerate(rows, start=2):
+        a, b = row.get(x), row.get(y)
+        if a in ("", None) or b in ("", None):
+            continue
+        xs.append(_number(a, path, line, x))
+        ys.append(_number(b, path, line, y))
+    return np.array(xs, dtype=np.float64), np.array(ys, dtype=np.float64)
+
+
+def _read_run(folder: Path) -> Run:
+    config_path, progress_path = folder / "config.json", folder / "progress.csv"
+    try:
+        config = json.loads(config_path.read_text())["config"]
+        env, algo, seed = config["env"], config["algo"], config["seed"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as error:
+        raise ValueError(
+            f"{config_path}: expected JSON with config.env, config.algo and config.seed "
+            f"({type(error).__name__}: {error})"
+        ) from None
+    if not isinstance(env, str) or not isinstance(algo, str):
+        raise ValueError(f"{config_path}: config.env and config.algo must be strings")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ValueError(f"{config_path}: config.seed must be an int, got {seed!r}")
+    try:
+        with progress_path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            columns = list(reader.fieldnames or [])
+    except (UnicodeDecodeError, csv.Error) as error:
+        raise ValueError(f"{progress_path}: not a readable CSV file ({error})") from None
+    for column in (PROBES, RETURN):
+        if column not in columns:
+            raise ValueError(f"{progress_path}: no {column} column")
+    probes, returns = _pairs(rows, PROBES, RETURN, progress_path)
+    if probes.size == 0:
+        raise ValueError(f"{progress_path}: no row with both {PROBES} and {RETURN}")
+    if np.any(np.diff(probes) < 0):
+        raise ValueError(f"{progress_path}: {PROBES} decreases between rows")
+    cosine = None
+    if COSINE in columns:
+        cos_probes, cos_values = _pairs(rows, PROBES, COSINE, progress_path)
+        if cos_probes.size:
+            cosine = (cos_probes, cos_values)
+    return Run(folder, env, algo, seed, probes, returns, cosine)
+
+
+def find_runs(study_dir: str | Path) -> list[Run]:
+    """Every run folder at any depth in ``study_dir`` (one with config.json and progress.csv).
+
+    Raises ValueError naming the folder when there is none, when a run's files are malformed,
+    or when two folders hold the same (task, algorithm, seed), which would count a seed twice.
+    """
+    root = Path(study_dir)
+    if not root.is_dir():
+        raise ValueError(f"{root}: not a folder")
+    folders = sorted(
+        p.parent for p in root.rglob("config.json") if (p.parent / "progress.csv").is_file()
+    )
+    if not folders:
+        raise ValueError(f"{root}: no run folders (with config.json and progress.csv) in it")
+    runs = [_read_run(folder) for folder in folders]
+    seen: dict[tuple[str, str, int], Path] = {}
+    for run in runs:
+        key = (run.task, run.algo, run.seed)
+        if key in seen:
+            raise ValueError(
+                f"{root}: {seen[key]} and {run.folder} are both {run.task} {run.algo} seed "
+                f"{run.seed}; point the report at a folder holding each seed once"
+            )
+        seen[key] = run.folder
+    return runs
+
+
+def _task_order(task: str) -> tuple[int, str]:
+    names = list(TABLE_1)
+    return (names.index(task), "") if task in names else (len(names), task)
+
+
+def _algo_order(algo: str) -> tuple[int, str]:
+    return (ALGO_ORDER.index(algo), "") if algo in ALGO_ORDER else (len(ALGO_ORDER), algo)
+
+
+def _truncated(run: Run, end: float) -> tuple[FloatArray, FloatArray]:
+    keep = run.probes <= end
+    return run.probes[keep], run.returns[keep]
+
+
+def _summarise_task(
+    task: str,
+    runs: list[Run],
+    confidence: float,
+    n_boot: int,
+    seed: int,
+    thresholds: Mapping[str, float],
+) -> TaskResult:
+    try:
+        grid = stats.common_grid([(run.probes, run.returns) for run in runs], GRID_POINTS)
+    except ValueError as error:
+        folders = ", ".join(str(run.folder) for run in runs)
+        raise ValueError(f"{task} ({folders}): {error}") from None
+    end = float(grid[-1])
+    shortest = min(runs, key=lambda run: (run.probes[-1], str(run.folder)))
+    by_algo: dict[str, list[Run]] = {}
+    for run in sorted(runs, key=lambda run: (_algo_order(run.algo), run.seed)):
+        by_algo.setdefault(run.algo, []).append(run)
+    finals = {
+        algo: np.array([stats.final_return(*_truncated(r, end), FINAL_FRACTION) for r in rs])
+        for algo, rs in by_algo.items()
+    }
+    initial = float(np.mean([run.returns[0] for run in runs]))
+    envs = tuple(sorted({run.env for run in runs}))
+    given = thresholds.get(task, next((thresholds[e] for e in envs if e in thresholds), None))
+    threshold: float | None
+    if given is not None:
+        threshold = float(given)
+        note = f"{_fmt(threshold)} (given)"
+    else:
+        best_algo = max(finals, key=lambda algo: (float(finals[algo].mean()), algo))
+        best = float(finals[best_algo].mean())
+        if best > initial:
+            threshold = initial + THRESHOLD_FRACTION * (best - initial)
+            note = (
+                f"{_fmt(threshold)}, the initial return {_fmt(initial)} plus "
+                f"{THRESHOLD_FRACTION:.0%} of the way to the best final mean, {_fmt(best)} "
+                f"({best_algo})"
+            )
+        else:
+            threshold = None
+            note = f"none: no algorithm's final mean is above the initial return {_fmt(initial)}"
+    results: dict[str, AlgoResult] = {}
+    for algo, rs in by_algo.items():
+        curves = stats.align([(r.probes, r.returns) for r in rs], grid)
+        final = finals[algo]
+        auc = np.asarray(stats.area_under_curve(grid, curves), dtype=np.float64)
+        low, high = stats.bootstrap_ci(
+            curves, np.mean, confidence, n_boot, metric_rng(seed, task, algo, "band")
+        )
+        to_threshold = tuple(
+            None if threshold is None else stats.probes_to_threshold(*_truncated(r, end), threshold)
+            for r in rs
+        )
+        results[algo] = AlgoResult(
+            algo=algo,
+            runs=tuple(rs),
+            curves=curves,
+            band=(low, high),
+            final=final,
+            final_ci=stats.bootstrap_ci(
+                final, np.mean, confidence, n_boot, metric_rng(seed, task, algo, "final")
+            ),
+            auc=auc,
+            auc_ci=stats.bootstrap_ci(
+                auc, np.mean, confidence, n_boot, metric_rng(seed, task, algo, "auc")
+            ),
+            iqm_final=stats.iqm(final),
+            iqm_final_ci=stats.stratified_bootstrap_ci(
+                [final], stats.iqm, confidence, n_boot, metric_rng(seed, task, algo, "iqm")
+            ),
+            to_threshold=to_threshold,
+        )
+    return TaskResult(task, envs, grid, shortest, initial, threshold, note, results)
+
+
+def summarise(
+    runs: Sequence[Run],
+    *,
+    confidence: float = 0.9,
+    n_boot: int = 2000,
+    seed: int = 0,
+    thresholds: Mapping[str, float] | None = None,
+) -> tuple[list[TaskResult], list[Comparison]]:
+    """Every task's results (in Table 1's order, then by name) and the comparisons over tasks.
+
+    ``thresholds`` maps a task name (or env id) to its probes-to-threshold return; tasks not
+    in it get the default rule of the module docstring.
+    """
+    if not runs:
+        raise ValueError("runs: expected at least one run")
+    by_task: dict[str, list[Run]] = {}
+    for run in runs:
+        by_task.setdefault(run.task, []).append(run)
+    tasks = [
+        _summarise_task(task, by_task[task], confidence, n_boot, seed, thresholds or {})
+        for task in sorted(by_task, key=_task_order)
+    ]
+    algos = sorted({run.algo for run in runs}, key=_algo_order)
+    comparisons = []
+    for i, algo in enumerate(algos):
+        for other in algos[i + 1 :]:
+            both = [t for t in tasks if algo in t.algos and other in t.algos]
+            if not both:
+                continue
+            xs = [t.algos[algo].final for t in both]
+            ys = [t.algos[other].final for t in both]
+            rng = metric_rng(seed, "improvement", algo, other)
+            comparisons.append(
+                Comparison(
+                    algo,
+                    other,
+                    tuple(t.task for t in both),
+                    stats.probability_of_improvement(xs, ys),
+                    stats.probability_of_improvement_ci(xs, ys, confidence, n_boot, rng),
+                )
+            )
+    return tasks, comparisons
+
+
+def _fmt(x: float) -> str:
+    """4 significant digits, never in scientific notation."""
+    if not math.isfinite(x):
+        return "—"
+    return np.format_float_positional(x, precision=4, unique=False, fractional=False, trim="-")
+
+
+def _fmt_ci(value: float, ci: tuple[float, float]) -> str:
+    return f"{_fmt(value)} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
+
+
+def _fmt_probes(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def _file_label(task: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", task).strip("-")
+
+
+def _results_md(
+    study_dir: Path,
+    tasks: list[TaskResult],
+    comparisons: list[Comparison],
+    confidence: float,
+    n_boot: int,
+    seed: int,
+) -> str:
+    level = f"{100 * confidence:g}%"
+    n_runs = sum(len(a.runs) for t in tasks for a in t.algos.values())
+    lines = [
+        f"# Results: {study_dir.name}",
+        "",
+        f"{n_runs} runs from `{study_dir}`, {len(tasks)} task(s). Intervals: {level} percentile "
+        f"bootstrap over seeds (Efron), {n_boot} resamples, seed {seed}; the IQM's and the "
+        "aggregate's are rliable's stratified bootstrap (Agarwal et al. 2021). With few seeds "
+        "such intervals are narrower than the truth warrants.",
+        "",
+        "- Each task's runs are cut at its budget, the smallest final probe count over its runs.",
+        f"- Final return: mean of the returns logged in the last {FINAL_FRACTION:.0%} of a "
+        "run's probes (within the budget); mean over seeds.",
+        "- Probes to threshold: first logged probe count with return ≥ the threshold; the "
+        "median over seeds counts a seed that never reached it as +∞ (so it is a number only "
+        "when more than half reached it), then how many seeds reached it.",
+        f"- AUC: the curve's mean over the probe grid ({GRID_POINTS} points from the latest "
+        "first probe count to the budget), in return units.",
+        "- IQM: interquartile mean over seeds (with 3 seeds or fewer, the plain mean).",
+        "",
+    ]
+    header = (
+        f"| algorithm | seeds | final return [{level} CI] | probes to threshold: median "
+        f"(reached) | AUC [{level} CI] | IQM of final return [{level} CI] |"
+    )
+    for t in tasks:
+        budget = _fmt_probes(float(t.grid[-1]))
+        lines += [
+            f"## {t.task}",
+            "",
+            f"Env: {', '.join(f'`{e}`' for e in t.envs)}. Budget: {budget} system probes "
+            f"(set by `{t.shortest.folder}`). Threshold: {t.threshold_note}.",
+            "",
+            header,
+            "|---|---|---|---|---|---|",
+        ]
+        for a in t.algos.values():
+            if t.threshold is None:
+                to_threshold = "— (no threshold)"
+            else:
+                median = a.median_to_threshold
+                shown = _fmt_probes(median) if math.isfinite(median) else "not reached"
+                to_threshold = f"{shown} ({a.reached}/{len(a.runs)})"
+            seeds = f"{len(a.runs)} ({', '.join(map(str, a.seeds))})"
+            lines.append(
+                f"| {a.algo} | {seeds} | {_fmt_ci(float(a.final.mean()), a.final_ci)} | "
+                f"{to_threshold} | {_fmt_ci(float(a.auc.mean()), a.auc_ci)} | "
+                f"{_fmt_ci(a.iqm_final, a.iqm_final_ci)} |"
+            )
+        lines.append("")
+    lines += ["## All tasks", ""]
+    if comparisons:
+        lines += [
+            "Probability of improvement (rliable): the chance that a random run of the first "
+            "algorithm ends with a higher final return than a random run of the second on the "
+            "same task (ties count half), averaged over the tasks where both ran. 0.5 is no "
+            "difference. An IQM of normalised returns over tasks is not given: the paper has "
+            "no reference scores to normalise each task's returns by.",
+            "",
+            f"| comparison | tasks | P(X > Y) [{level} CI] |",
+            "|---|---|---|",
+        ]
+        for c in comparisons:
+            lines.append(
+                f"| P({c.algo} > {c.other}) | {len(c.tasks)} ({', '.join(c.tasks)}) | "
+                f"{_fmt_ci(c.value, c.ci)} |"
+            )
+    else:
+        lines.append("One algorithm only: no comparison over tasks.")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _colour(algo: str, algos: Sequence[str]) -> str:
+    if algo in COLOURS:
+        return COLOURS[algo]
+    others = [a for a in algos if a not in COLOURS]
+    return f"C{(2 + others.index(algo)) % 10}"
+
+
+def _draw_task(ax: Any, t: TaskResult, algos: Sequence[str], confidence: float) -> None:
+    from matplotlib.ticker import EngFormatter
+
+    for a in t.algos.values():
+        colour = _colour(a.algo, algos)
+        n = len(a.runs)
+        label = f"{a.algo} ({n} seed{'s' if n != 1 else ''})"
+        ax.plot(t.grid, a.curves.mean(axis=0), color=colour, linewidth=1.8, label=label)
+        ax.fill_between(t.grid, a.band[0], a.band[1], color=colour, alpha=0.25, linewidth=0)
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1M: no overlapping labels
+    ax.set_xlabel("system probes")
+    ax.set_ylabel("mean episode return")
+    ax.set_title(t.task)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small", title=f"mean, {100 * confidence:g}% CI", title_fontsize="small")
+
+
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def _grid_shape(n: int) -> tuple[int, int]:
+    """Panels per row and column: 1 × n up to 3, 2 × 2 for 4, then rows of 3 (2 × 3 for 6)."""
+    if n <= 3:
+        return 1, n
+    if n == 4:
+        return 2, 2
+    return math.ceil(n / 3), 3
+
+
+def write_report(
+    study_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    confidence: float = 0.9,
+    n_boot: int = 2000,
+    seed: int = 0,
+    thresholds: Mapping[str, float] | None = None,
+) -> list[Path]:
+    """Write the study's figures and results.md into ``out_dir`` (default STUDY_DIR/report).
+
+    Returns the paths written: each task's figure (and diagnostics figure, when logged), then
+    figure-all.png, then results.md. The output is a deterministic function of the runs and
+    the arguments. Raises ValueError naming the folder when it holds no runs or a run's
+    files are malformed.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never needs a display
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    root = Path(study_dir)
+    runs = find_runs(root)
+    tasks, comparisons = summarise(
+        runs, confidence=confidence, n_boot=n_boot, seed=seed, thresholds=thresholds
+    )
+    out = root / "report" if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    algos = sorted({run.algo for run in runs}, key=_algo_order)
+    written = []
+    for t in tasks:
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        _draw_task(ax, t, algos, confidence)
+        fig.tight_layout()
+        path = out / f"figure-{_file_label(t.task)}.png"
+        _save(fig, path)
+        written.append(path)
+        with_cosine = [r for a in t.algos.values() for r in a.runs if r.cosine is not None]
+        if with_cosine:
+            fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+            for r in with_cosine:
+                assert r.cosine is not None
+                ax.plot(*r.cosine, linewidth=1.0, label=f"{r.algo} seed {r.seed}")
+            ax.axhline(0.0, color="black", linewidth=0.8)
+            ax.set_ylim(-1.05, 1.05)
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+            ax.set_xlabel("system probes")
+            ax.set_ylabel(COSINE)
+            ax.set_title(f"{t.task}: estimator diagnostics")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize="small")
+            fig.tight_layout()
+            path = out / f"diagnostics-{_file_label(t.task)}.png"
+            _save(fig, path)
+            written.append(path)
+    rows, cols = _grid_shape(len(tasks))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.4 * rows), dpi=100, squeeze=False)
+    for ax, t in zip(axes.flat, tasks, strict=False):  # spare panels are hidden below
+        _draw_task(ax, t, algos, confidence)
+    for ax in list(axes.flat)[len(tasks) :]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    path = out / "figure-all.png"
+    _save(fig, path)
+    written.append(path)
+    path = out / "results.md"
+    tmp = path.with_name("results.tmp.md")
+    tmp.write_text(_results_md(root, tasks, comparisons, confidence, n_boot, seed))
+    tmp.replace(path)
+    written.append(path)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m hapg.report STUDY_DIR``: write the report and print the files written."""
+    parser = argparse.ArgumentParser(
+        prog="python -m hapg.report", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("study_dir", type=Path)
+    parser.add_argument("--out", type=Path, help="output folder (default: STUDY_DIR/report)")
+    parser.add_argument("--confidence", type=float, default=0.9)
+    parser.add_argument("--n-boot", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        paths = write_report(
+            args.study_dir,
+            args.out,
+            confidence=args.confidence,
+            n_boot=args.n_boot,
+            seed=args.seed,
+        )
+    except ValueError as error:
+        print(f"hapg.report: error: {error}", file=sys.stderr)
+        return 1
+    for path in paths:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
