@@ -49,6 +49,14 @@ def _parser() -> argparse.ArgumentParser:
         help="any other RunConfig setting, e.g. --set lr=0.02 --set m=1000",
     )
     train.add_argument(
+        "--diagnostics",
+        type=int,
+        metavar="K",
+        help="every K iterations, compare the gradient estimate with an independent "
+        "large-batch gradient at the same θ (logged as diagnostics/*; its probes are not "
+        "counted); the batch size is --set diagnostics_probes=N (20000)",
+    )
+    train.add_argument(
         "--log-interval", type=int, default=10, help="print a table every N iterations (10)"
     )
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -112,6 +120,7 @@ def _train(args: argparse.Namespace) -> int:
                 ("--seed", args.seed),
                 ("--workers", args.workers),
                 ("--out", args.out),
+                ("--diagnostics", args.diagnostics),
             )
             if value is not None
         ]
@@ -131,6 +140,8 @@ def _train(args: argparse.Namespace) -> int:
             settings["total_steps"] = args.total_steps
         if args.workers is not None:
             settings["workers"] = args.workers
+        if args.diagnostics is not None:
+            settings["diagnostics_every"] = args.diagnostics
         label = (task_name(env) or env).replace("/", "_")
         run_dir = args.out or Path("runs") / f"{label}-{algo_name}-seed{seed}"
         if (run_dir / CHECKPOINT_NAME).exists():

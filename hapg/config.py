@@ -52,6 +52,13 @@ class RunConfig:
     """Sampler worker processes (0 samples in the main process). Part of the seed's meaning."""
     checkpoint_every: int = 10
     """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+    diagnostics_every: int = 0
+    """Every K iterations (0: never), compare the gradient estimate the iteration stepped along
+    with an independent large-batch gradient at the same θ, and log the cosine and relative
+    error (``diagnostics/*``). Its probes are not counted in the budget, and it samples on its
+    own random stream, so the run's numbers are the same with or without it."""
+    diagnostics_probes: int = 20_000
+    """Probes of each independent diagnostics batch."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting that cannot be right."""
@@ -68,6 +75,14 @@ class RunConfig:
         for name in ("total_steps", "horizon", "batch_size", "m0", "m", "epoch_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
+        if self.diagnostics_every < 0:
+            raise ValueError(
+                f"diagnostics_every: expected 0 (off) or more, got {self.diagnostics_every}"
+            )
+        if self.diagnostics_probes < 1:
+            raise ValueError(
+                f"diagnostics_probes: expected a positive integer, got {self.diagnostics_probes}"
+            )
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every: expected 1 or more, got {self.checkpoint_every}")
         if self.workers < 0:

@@ -89,12 +89,13 @@ def format_table(values: dict[str, Any]) -> str:
     """stable-baselines3's table: keys grouped by namespace, values right of a bar."""
     rows: list[tuple[str, str]] = []
     last_group = None
-    for key in sorted(values, key=lambda k: (k.split("/")[0], k)):
+    shown = {k: v for k, v in values.items() if v is not None}  # None: not measured this time
+    for key in sorted(shown, key=lambda k: (k.split("/")[0], k)):
         group, _, name = key.partition("/")
         if group != last_group:
             rows.append((f"{group}/", ""))
             last_group = group
-        rows.append((f"   {name}", _format_value(values[key])))
+        rows.append((f"   {name}", _format_value(shown[key])))
     key_width = max(len(k) for k, _ in rows)
     value_width = max(len(v) for _, v in rows)
     line = "-" * (key_width + value_width + 7)

@@ -7,7 +7,8 @@ from pathlib import Path
 
 
 def read_progress(path: Path) -> dict[str, list[float]]:
-    """progress.csv as columns of floats (empty cells are skipped per column)."""
+    """progress.csv as columns of floats (empty cells are skipped per column; use
+    :func:`read_pairs` for a column that is empty on some rows)."""
     columns: dict[str, list[float]] = {}
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
@@ -31,6 +32,54 @@ def plot_learning_curve(progress_csv: Path, out_png: Path, title: str | None = N
     ax.set_ylabel("mean episode return")
     ax.set_title(title or progress_csv.parent.name)
     ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = out_png.with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out_png)
+
+
+def read_pairs(path: Path, x: str, y: str) -> tuple[list[float], list[float]]:
+    """The rows of progress.csv where both ``x`` and ``y`` have a value, as two lists."""
+    xs, ys = [], []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get(x) not in ("", None) and row.get(y) not in ("", None):
+                xs.append(float(row[x]))
+                ys.append(float(row[y]))
+    return xs, ys
+
+
+def plot_diagnostics(progress_csv: Path, out_png: Path) -> None:
+    """Write a PNG of the estimator diagnostics (``diagnostics_every``) against system probes:
+    the cosine between the run's gradient estimate and an independent large-batch gradient,
+    with the cosine between the two halves of that batch as its noise floor, and the relative
+    error where the run logged it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    probes = "time/system_probes"
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6, 6), dpi=100, sharex=True)
+    top.plot(
+        *read_pairs(progress_csv, probes, "diagnostics/cosine"), ".-", label="estimate vs fresh"
+    )
+    top.plot(
+        *read_pairs(progress_csv, probes, "diagnostics/fresh_half_cosine"),
+        ":",
+        color="grey",
+        label="fresh half vs half",
+    )
+    top.set_ylabel("cosine")
+    top.set_ylim(-1.05, 1.05)
+    top.legend(loc="lower left")
+    top.grid(alpha=0.3)
+    bottom.plot(*read_pairs(progress_csv, probes, "diagnostics/relative_error"), ".-")
+    bottom.set_ylabel("‖estimate − fresh‖ / ‖fresh‖")
+    bottom.set_xlabel("system probes")
+    bottom.grid(alpha=0.3)
+    top.set_title(f"{progress_csv.parent.name}: gradient estimate diagnostics")
     fig.tight_layout()
     tmp = out_png.with_suffix(".tmp.png")
     fig.savefig(tmp)

@@ -210,3 +210,56 @@ def test_hapg_steps_are_normalized_and_epochs_restart():
 
     run.learn(3000, callback=record)
     np.testing.assert_allclose([np.linalg.norm(s) for s in steps], 0.07, rtol=1e-12)
+
+
+@pytest.mark.parametrize("algo", [hapg.HAPG, hapg.REINFORCE])
+def test_diagnostics_do_not_change_the_run(algo, tmp_path):
+    """The diagnostics batches come from their own stream and are not counted: θ, the probe
+    count and every logged training value are the same with them as without them."""
+    plain = _small(algo, tmp_path / "plain").learn(2500)
+    probed = _small(
+        algo, tmp_path / "probed", diagnostics_every=2, diagnostics_probes=300
+    ).learn(2500)
+    assert plain.policy.get_params().tobytes() == probed.policy.get_params().tobytes()
+    assert plain.num_timesteps == probed.num_timesteps
+    with_diagnostics = _rows(tmp_path / "probed")
+    for row_plain, row in zip(_rows(tmp_path / "plain"), with_diagnostics, strict=True):
+        assert row_plain == {k: v for k, v in row.items() if not k.startswith("diagnostics/")}
+    measured = [row["diagnostics/cosine"] != "" for row in with_diagnostics]
+    assert measured == [(i + 1) % 2 == 0 for i in range(len(with_diagnostics))]
+    for row in with_diagnostics:
+        if row["diagnostics/cosine"]:
+            assert -1.0 <= float(row["diagnostics/cosine"]) <= 1.0
+            # REINFORCE centres Ψ by default, which changes the gradient's scale.
+            assert (row["diagnostics/relative_error"] != "") == (algo is hapg.HAPG)
+    assert (tmp_path / "probed" / "diagnostics.png").stat().st_size > 0
+
+
+def test_diagnostics_compare_the_estimate_with_a_fresh_batch_at_the_same_theta():
+    """Rebuild the first diagnostic by hand: the fresh batch is the sampler's stream-1 call 0
+    at θ_t, and the estimate is g_t; the logged cosine and relative error must be theirs."""
+    from hapg.estimators import policy_gradient
+    from hapg.returns import discounted_returns
+    from hapg.sampling import Sampler
+
+    seen = {}
+
+    def grab(a):
+        seen.update(theta=a.theta_prev.copy(), estimate=a.estimate.copy(), log=dict(a.last_log))
+        return False  # stop after the first iteration
+
+    algo = _small(hapg.HAPG, None, baseline="none", diagnostics_every=1, diagnostics_probes=700)
+    algo.learn(10_000, callback=grab)
+    c = algo.config
+    with Sampler(c.env, algo.policy, horizon=c.horizon, seed=c.seed, workers=0) as sampler:
+        batch = sampler.sample(c.diagnostics_probes, seen["theta"], stream=1)
+    algo.policy.set_params(seen["theta"])
+    fresh = policy_gradient(algo.policy, batch, discounted_returns(batch, c.gamma, c.psi))
+    g = seen["estimate"]
+    cosine = g @ fresh / (np.linalg.norm(g) * np.linalg.norm(fresh))
+    relative = np.linalg.norm(g - fresh) / np.linalg.norm(fresh)
+    # The run adds the two halves' gradient sums before dividing, this adds them in one call:
+    # the same terms in another order, a difference of a few ε relative.
+    assert seen["log"]["diagnostics/cosine"] == pytest.approx(cosine, rel=1e-12)
+    assert seen["log"]["diagnostics/relative_error"] == pytest.approx(relative, rel=1e-12)
+    assert abs(cosine) < 0.999  # an independent batch: not the estimate's own batch again

@@ -37,6 +37,18 @@ from hapg.sampling import Sampler, describe_env, make_env
 Callback = Callable[["Algorithm"], bool | None]
 
 
+#: The sampler stream of the diagnostics batches (training samples on stream 0).
+DIAGNOSTICS_STREAM = 1
+#: What ``diagnostics_every`` logs; the keys are recorded (empty) on every iteration, so that
+#: progress.csv has the same columns throughout.
+DIAGNOSTIC_KEYS = (
+    "diagnostics/cosine",
+    "diagnostics/relative_error",
+    "diagnostics/fresh_grad_norm",
+    "diagnostics/fresh_half_cosine",
+)
+
+
 class TrainingError(RuntimeError):
     """A run stopped because a number went bad; the message names the iteration and what."""
 
@@ -166,12 +178,14 @@ class Algorithm:
                 before = (sampler.sample_seconds, sampler.env_seconds)
                 try:
                     batch = self._iteration(sampler, logger)
+                    diagnostics_seconds = self._record_diagnostics(sampler, logger)
                 except BaseException:
                     self._set_state(snapshot)  # nothing of an unfinished iteration survives
                     raise
                 # The counters, the CSV row and the checkpoint of a finished iteration go
                 # together: a Ctrl-C in between would save a checkpoint that disagrees with
                 # progress.csv, so it is held until they are all written.
+                started += diagnostics_seconds  # the run's own time leaves them out
                 with _sigint_deferred():
                     self.iteration += 1
                     self.num_timesteps += batch.n_steps
@@ -208,14 +222,67 @@ class Algorithm:
                 bar.close()
             logger.close()
             if self.run_dir is not None and self._csv_rows:
-                from hapg.plots import plot_learning_curve
+                from hapg.plots import plot_diagnostics, plot_learning_curve
 
                 plot_learning_curve(
                     self.run_dir / "progress.csv", self.run_dir / "learning_curve.png"
                 )
+                if self.config.diagnostics_every > 0:
+                    plot_diagnostics(
+                        self.run_dir / "progress.csv", self.run_dir / "diagnostics.png"
+                    )
         if self.run_dir is not None:
             self.save(self.run_dir / CHECKPOINT_NAME)
         return self
+
+    def _diagnostic_estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """(θ_t, the gradient estimate the last iteration stepped along from θ_t, and whether
+        that estimate has the scale of ∇J, so that a relative error means something)."""
+        raise NotImplementedError
+
+    def _record_diagnostics(self, sampler: Sampler, logger: Logger) -> float:
+        """Every ``diagnostics_every`` iterations, compare the last estimate with a fresh one.
+
+        The fresh gradient comes from ``diagnostics_probes`` probes sampled at θ_t on the
+        sampler's diagnostics stream (its own seeds and call counter; every sampler call
+        reseeds its envs, so the training stream is not moved), with the same Ψ and the
+        current baseline, which was fitted on other batches, so it stays unbiased. The two
+        halves of the fresh batch also give the cosine between two independent estimates of
+        half the size: how far the fresh gradient itself can be trusted. Returns the seconds
+        spent, which the run's elapsed time leaves out.
+        """
+        c = self.config
+        if c.diagnostics_every == 0:
+            return 0.0
+        values: dict[str, float | None] = dict.fromkeys(DIAGNOSTIC_KEYS)
+        started = time.perf_counter()
+        if (self.iteration + 1) % c.diagnostics_every == 0:
+            theta_at, estimate, same_scale = self._diagnostic_estimate()
+            theta_now = self.policy.get_params()  # before sampling: workers=0 samples with it
+            batch = sampler.sample(c.diagnostics_probes, theta_at, stream=DIAGNOSTICS_STREAM)
+            returns = discounted_returns(batch, c.gamma, c.psi)  # type: ignore[arg-type]
+            weights = returns if self.baseline is None else returns - self.baseline.predict(batch)
+            half = batch.n_trajectories // 2
+            split = int(batch.starts[half]) if half > 0 else batch.n_steps
+            try:
+                self.policy.set_params(theta_at)
+                g_a = self.policy.grad(batch.obs[:split], batch.actions[:split], weights[:split])
+                g_b = self.policy.grad(batch.obs[split:], batch.actions[split:], weights[split:])
+            finally:
+                self.policy.set_params(theta_now)
+            fresh = (g_a + g_b) / batch.n_trajectories
+            fresh_norm = float(np.linalg.norm(fresh))
+            values["diagnostics/cosine"] = _cosine(estimate, fresh)
+            if same_scale and fresh_norm > 0.0:
+                values["diagnostics/relative_error"] = float(
+                    np.linalg.norm(estimate - fresh) / fresh_norm
+                )
+            values["diagnostics/fresh_grad_norm"] = fresh_norm
+            if half > 0:
+                values["diagnostics/fresh_half_cosine"] = _cosine(g_a, g_b)
+        for key, value in values.items():
+            logger.record(key, value)
+        return time.perf_counter() - started
 
     def _record_common(self, logger: Logger, batch: Batch, steps_at_start: int) -> None:
         returns = batch.episode_returns()
@@ -351,6 +418,11 @@ class Algorithm:
         finally:
             env.close()
         return float(np.mean(totals)), float(np.std(totals))
+
+
+def _cosine(a: NDArray[np.float64], b: NDArray[np.float64]) -> float | None:
+    norms = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return float(a @ b) / norms if norms > 0.0 else None
 
 
 @contextmanager

@@ -73,6 +73,9 @@ class HAPG(Algorithm):
         logger.record("train/learning_rate", c.lr)
         return batch
 
+    def _diagnostic_estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        return self.theta_prev, self.estimate, True  # θ_t and g_t, after the iteration
+
     def _get_algo_state(self) -> dict[str, NDArray[Any]]:
         return {"theta_prev": self.theta_prev.copy(), "estimate": self.estimate.copy()}
 

@@ -46,12 +46,18 @@ class REINFORCE(Algorithm):
         step = self.optimizer.step(gradient)
         self._check_finite("parameter vector θ", theta + step)
         self.policy.set_params(theta + step)
+        self._last_gradient = (theta, gradient)  # for diagnostics, right after this iteration
         if self.baseline is not None:
             self.baseline.fit(batch, returns)
         logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
         logger.record("train/step_length", float(np.linalg.norm(step)))
         logger.record("train/learning_rate", self.config.lr)
         return batch
+
+    def _diagnostic_estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        theta, gradient = self._last_gradient
+        # Centred and scaled Ψ change the gradient's scale: then only its direction compares.
+        return theta, gradient, not self.config.center_adv
 
     def _get_algo_state(self) -> dict[str, NDArray[Any]]:
         return self.optimizer.get_state()
