@@ -1,4 +1,4 @@
-"""The ``hapg`` command: ``hapg train`` and ``hapg evaluate``.
+"""The ``hapg`` command: ``hapg train``, ``evaluate``, ``compare`` and ``plot``.
 
 Anything a user typed that cannot work ends in a one-line ``hapg: error: …`` and exit code 1
 (argparse's own usage errors exit with 2); Ctrl-C saves a checkpoint and exits with 130.
@@ -69,6 +69,45 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--video", action="store_true", help="record each episode to RUN_DIR/videos (needs moviepy)"
     )
+    compare = commands.add_parser(
+        "compare",
+        help="run a multi-seed study: every (env, algo, seed) job, each in its run folder",
+        description="Run every (env, algorithm, seed) job of a study into OUT, one run folder "
+        "per job as `hapg train` writes it. Finished jobs are skipped and interrupted ones "
+        "resumed, so re-running the same command finishes a study. Then: hapg plot OUT.",
+    )
+    compare.add_argument("--envs", nargs="+", required=True, help="Table 1 tasks or env ids")
+    compare.add_argument(
+        "--algos", nargs="+", choices=("hapg", "reinforce"), default=["hapg", "reinforce"]
+    )
+    compare.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (10, as the paper)")
+    compare.add_argument("--preset", choices=("paper", "default"), help="as for hapg train")
+    compare.add_argument("--total-steps", type=int, help="budget per run (default: the preset's)")
+    compare.add_argument("--out", type=Path, required=True, help="the study folder")
+    compare.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="as for hapg train"
+    )
+    compare.add_argument(
+        "--diagnostics", type=int, metavar="K", help="as for hapg train (HAPG and REINFORCE)"
+    )
+    compare.add_argument("--backend", choices=("local", "ray"), default="local")
+    compare.add_argument(
+        "--jobs", type=int, help="local backend: jobs at once (default: the number of cores)"
+    )
+    compare.add_argument("--address", help="ray backend: the cluster's address (default: local)")
+
+    plot = commands.add_parser(
+        "plot",
+        help="figures and tables of a study folder",
+        description="Write figure-<task>.png, figure-all.png and results.md for the runs in "
+        "DIR: mean return against system probes with bootstrap bands, final return, probes "
+        "to a threshold, area under the curve and IQM (see hapg/report.py).",
+    )
+    plot.add_argument("study_dir", type=Path, help="a folder of run folders")
+    plot.add_argument("--out", type=Path, help="where to write (default DIR/report)")
+    plot.add_argument("--confidence", type=float, default=0.9, help="interval level (0.9)")
+    plot.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples (2000)")
+    plot.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (0)")
     return parser
 
 
@@ -192,6 +231,77 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from hapg.compare import JobResult, plan_study, run_study
+
+    settings = _parse_settings(args.set)
+    if args.diagnostics is not None:
+        settings["diagnostics_every"] = args.diagnostics
+    if args.seeds < 1:
+        raise ValueError(f"--seeds: expected 1 or more, got {args.seeds}")
+    study = plan_study(
+        args.envs,
+        args.algos,
+        range(args.seeds),
+        args.out,
+        preset=args.preset,
+        total_steps=args.total_steps,
+        settings=settings,
+    )
+    total = len(study.jobs)
+    print(f"hapg: {total} jobs into {study.out} ({args.backend} backend)")
+    finished = 0
+
+    def report(result: JobResult) -> None:
+        nonlocal finished
+        finished += 1
+        if result.status == "failed":
+            detail = f"failed: {result.error}"
+        elif result.status == "skipped":
+            detail = "already finished"
+        else:
+            last = "" if result.last_return is None else f", last return {result.last_return:.1f}"
+            detail = f"{result.num_timesteps} probes in {result.seconds:.0f} s{last}"
+        print(f"[{finished}/{total}] {result.label}: {detail}", flush=True)
+
+    try:
+        results = run_study(
+            study, backend=args.backend, jobs=args.jobs, address=args.address, on_result=report
+        )
+    except KeyboardInterrupt:
+        print(
+            "\nhapg: interrupted; the running jobs saved checkpoints. Run the same command "
+            "again to finish the study.",
+            file=sys.stderr,
+        )
+        return 130
+    failed = [r for r in results if r.status == "failed"]
+    if failed:
+        print(f"hapg: error: {len(failed)} of {total} jobs failed: {failed[0].label}: "
+              f"{failed[0].error}", file=sys.stderr)  # fmt: skip
+        return 1
+    print(f"hapg: study complete; figures and tables with: hapg plot {study.out}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from hapg.report import write_report
+
+    paths = write_report(
+        args.study_dir,
+        args.out,
+        confidence=args.confidence,
+        n_boot=args.n_boot,
+        seed=args.seed,
+    )
+    for path in paths:
+        print(path)
+    return 0
+
+
+COMMANDS = {"train": _train, "evaluate": _evaluate, "compare": _compare, "plot": _plot}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hapg`` command; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -199,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     from hapg.sampling import WorkerError
 
     try:
-        return _train(args) if args.command == "train" else _evaluate(args)
+        return COMMANDS[args.command](args)
     except (ValueError, OSError, TrainingError, WorkerError, RuntimeError) as e:
         lines = str(e).strip().splitlines() or [type(e).__name__]
         # A worker's traceback is for developers; the user gets its first and last lines.

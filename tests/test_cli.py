@@ -148,3 +148,33 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     result = hapg_cli("train", "--resume", run, "--total-steps", str(meta["num_timesteps"] + 2000),
                       "--no-progress")  # fmt: skip
     assert result.returncode == 0, result.stderr
+
+
+def test_compare_then_plot_gives_figures_and_tables(tmp_path):
+    study = tmp_path / "study"
+    args = ["compare", "--envs", "CartPole", "--seeds", "2", "--total-steps", "1500",
+            "--out", study, "--set", "m0=500", "--set", "m=150", "--set", "batch_size=500",
+            "--diagnostics", "2", "--set", "diagnostics_probes=500"]  # fmt: skip
+    result = hapg_cli(*args)
+    assert result.returncode == 0, result.stderr
+    assert "[4/4]" in result.stdout and "hapg plot" in result.stdout
+    again = hapg_cli(*args)
+    assert again.stdout.count("already finished") == 4, again.stdout
+    plotted = hapg_cli("plot", study)
+    assert plotted.returncode == 0, plotted.stderr
+    for name in ("figure-CartPole.png", "figure-all.png", "diagnostics-CartPole.png"):
+        assert (study / "report" / name).stat().st_size > 0
+    table = (study / "report" / "results.md").read_text()
+    assert "| hapg | 2 (0, 1) |" in table and "| reinforce | 2 (0, 1) |" in table
+
+
+def test_compare_and_plot_errors_are_one_line(tmp_path):
+    assert_one_line_error(
+        hapg_cli("compare", "--envs", "NoSuchEnv-v9", "--seeds", "1", "--out", tmp_path / "s"),
+        "NoSuchEnv-v9",
+    )
+    assert_one_line_error(
+        hapg_cli("compare", "--envs", "CartPole", "--seeds", "0", "--out", tmp_path / "s"),
+        "--seeds",
+    )
+    assert_one_line_error(hapg_cli("plot", tmp_path), str(tmp_path))

@@ -79,6 +79,18 @@ class Algorithm:
         config = make_config(env, self.name, preset=preset, seed=seed, **settings)
         self._setup(config, run_dir, verbose, progress_bar)
 
+    @classmethod
+    def from_config(
+        cls, config: RunConfig, run_dir: str | Path | None = None, *, verbose: int = 1
+    ) -> Algorithm:
+        """A new run with exactly ``config`` (``config.algo`` must name this class)."""
+        if config.algo != cls.name:
+            raise ValueError(f"config.algo is {config.algo!r}, but this is {cls.name!r}")
+        config.validate()
+        algo = cls.__new__(cls)
+        algo._setup(config, run_dir, verbose, progress_bar=False)
+        return algo
+
     def _setup(
         self, config: RunConfig, run_dir: str | Path | None, verbose: int, progress_bar: bool
     ) -> None:

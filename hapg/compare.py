@@ -1,0 +1,235 @@
+"""Multi-seed studies: every (task, algorithm, seed) job of a comparison, locally or on Ray.
+
+    hapg compare --envs CartPole Swimmer-v5 --algos hapg reinforce --seeds 10 --out DIR
+    hapg plot DIR
+
+Each job is one training run in its own folder, ``DIR/<task>-<algo>-seed<seed>``, exactly as
+``hapg train`` writes it. A job whose checkpoint has reached its budget is skipped; one with
+an earlier checkpoint is resumed from it, so re-running an interrupted study finishes it.
+
+A job's numbers depend only on its settings (:class:`~hapg.config.RunConfig`, seed included),
+so they are the same whichever backend ran it and in whatever order. Jobs sample in their own
+process (``workers=0``, which has the same random streams as one worker process); the
+parallelism is across jobs: a local pool of processes, or Ray tasks.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
+from hapg.config import RunConfig
+from hapg.presets import make_config, task_name
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run of a study."""
+
+    config: RunConfig
+    run_dir: Path
+
+    @property
+    def label(self) -> str:
+        return self.run_dir.name
+
+
+@dataclass
+class JobResult:
+    """What a finished (or failed) job reports back."""
+
+    label: str
+    status: str  # "done", "skipped" (already finished) or "failed"
+    num_timesteps: int = 0
+    seconds: float = 0.0
+    last_return: float | None = None
+    error: str | None = None
+
+
+@dataclass
+class Study:
+    """The jobs of ``hapg compare`` and where they go."""
+
+    out: Path
+    jobs: list[Job] = field(default_factory=list)
+
+
+def plan_study(
+    envs: Sequence[str],
+    algos: Sequence[str],
+    seeds: Sequence[int],
+    out: str | Path,
+    *,
+    preset: str | None = None,
+    total_steps: int | None = None,
+    settings: dict[str, Any] | None = None,
+) -> Study:
+    """Every (env, algo, seed) job, with its settings checked now rather than mid-study.
+
+    A folder that already holds a run with other settings is an error naming it: resuming it
+    would mix two studies.
+    """
+    if not envs or not algos or not seeds:
+        raise ValueError("compare: expected at least one env, one algorithm and one seed")
+    overrides = dict(settings or {})
+    overrides.setdefault("workers", 0)  # parallel across jobs, not within one
+    if total_steps is not None:
+        overrides["total_steps"] = total_steps
+    study = Study(Path(out))
+    for env in envs:
+        label = (task_name(env) or env).replace("/", "_")
+        for algo in algos:
+            for seed in seeds:
+                config = make_config(env, algo, preset=preset, seed=seed, **overrides)
+                run_dir = study.out / f"{label}-{algo}-seed{seed}"
+                _check_same_settings(run_dir, config)
+                study.jobs.append(Job(config, run_dir))
+    return study
+
+
+def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    try:
+        existing = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: cannot read the run's settings ({e})") from None
+    ignore = {"total_steps"}  # a longer budget continues the same run
+    mismatched = sorted(
+        k for k, v in config.to_dict().items() if k not in ignore and existing.get(k) != v
+    )
+    if mismatched:
+        raise ValueError(
+            f"{run_dir} holds a run with other settings ({', '.join(mismatched)}); "
+            "use another --out, or the settings it was started with"
+        )
+
+
+def run_job(job: Job) -> JobResult:
+    """Run (or resume, or skip) one job in this process; errors come back in the result."""
+    import hapg
+
+    hapg.set_num_threads(1)  # one core per job: the jobs are the parallelism
+    started = time.perf_counter()
+    checkpoint = job.run_dir / CHECKPOINT_NAME
+    try:
+        if checkpoint.exists():
+            _, meta = load_checkpoint(checkpoint)
+            if int(meta["num_timesteps"]) >= job.config.total_steps:
+                return JobResult(job.label, "skipped", int(meta["num_timesteps"]))
+            algo = hapg.load(job.run_dir)
+            algo.verbose = 0
+        else:
+            from hapg.algos import ALGORITHMS
+
+            algo = ALGORITHMS[job.config.algo].from_config(job.config, job.run_dir, verbose=0)
+        algo.learn(job.config.total_steps)
+    except Exception as e:  # one failed job must not stop the others
+        return JobResult(
+            job.label, "failed", seconds=time.perf_counter() - started, error=f"{e}".strip()
+        )
+    return JobResult(
+        job.label,
+        "done",
+        algo.num_timesteps,
+        time.perf_counter() - started,
+        algo.last_log.get("rollout/ep_rew_mean"),
+    )
+
+
+def run_study(
+    study: Study,
+    *,
+    backend: str = "local",
+    jobs: int | None = None,
+    address: str | None = None,
+    on_result: Callable[[JobResult], None] | None = None,
+) -> list[JobResult]:
+    """Run every job of ``study``; returns their results in the study's order.
+
+    ``backend="local"`` runs ``jobs`` processes at once (default: the number of cores);
+    ``"ray"`` submits each job as a Ray task (one CPU each) to the cluster at ``address``, or
+    to a Ray instance started on this machine when there is none. With Ray, ``study.out``
+    must be on a file system that every node sees.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if jobs is not None and jobs < 1:
+        raise ValueError(f"jobs: expected 1 or more, got {jobs}")
+    study.out.mkdir(parents=True, exist_ok=True)
+    (study.out / "study.json").write_text(
+        json.dumps({"jobs": [_job_record(j) for j in study.jobs]}, indent=2) + "\n"
+    )
+    report = on_result or (lambda result: None)
+    if backend == "ray":
+        results = _run_ray(study.jobs, address, report)
+    else:
+        results = _run_local(study.jobs, jobs or mp.cpu_count(), report)
+    order = {job.label: i for i, job in enumerate(study.jobs)}
+    return sorted(results, key=lambda r: order[r.label])
+
+
+def _job_record(job: Job) -> dict[str, Any]:
+    return {"run_dir": job.run_dir.name, "config": job.config.to_dict()}
+
+
+def _run_local(
+    jobs: list[Job], n_processes: int, report: Callable[[JobResult], None]
+) -> list[JobResult]:
+    if n_processes == 1:
+        results = []
+        for job in jobs:
+            results.append(run_job(job))
+            report(results[-1])
+        return results
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    results = []
+    with ProcessPoolExecutor(n_processes, mp_context=mp.get_context(method)) as pool:
+        pending = {pool.submit(run_job, job) for job in jobs}
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    results.append(future.result())
+                    report(results[-1])
+        except KeyboardInterrupt:
+            # The jobs got the same Ctrl-C and save their checkpoints; queued ones never start.
+            for future in pending:
+                future.cancel()
+            raise
+    return results
+
+
+def _run_ray(
+    jobs: list[Job], address: str | None, report: Callable[[JobResult], None]
+) -> list[JobResult]:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("backend ray: needs the ray package (pip install 'hapg[ray]')") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(run_job)
+        pending = [remote.remote(job) for job in jobs]
+        results = []
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                results.append(ray.get(ref))
+                report(results[-1])
+        return results
+    finally:
+        if started_here:
+            ray.shutdown()

@@ -1,0 +1,109 @@
+"""Multi-seed studies (hapg.compare): planning, skipping and resuming, and backend equality."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+import hapg
+from hapg.compare import plan_study, run_job, run_study
+
+# Wall-clock columns; every other logged value is a function of the run's settings alone.
+TIME_COLUMNS = {"time/fps", "time/time_elapsed", "time/sample_seconds", "time/env_seconds"}
+TINY = {"m0": 600, "m": 150, "epoch_length": 3, "batch_size": 400}
+
+
+def tiny_study(out: Path, total: int = 2000, seeds: int = 2):
+    return plan_study(
+        ["CartPole"], ["hapg", "reinforce"], range(seeds), out, total_steps=total, settings=TINY
+    )
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "progress.csv").open() as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in csv.DictReader(f)]
+
+
+def test_plan_has_one_job_per_env_algo_and_seed(tmp_path):
+    study = tiny_study(tmp_path, seeds=3)
+    assert sorted(job.label for job in study.jobs) == sorted(
+        f"CartPole-{algo}-seed{seed}" for algo in ("hapg", "reinforce") for seed in range(3)
+    )
+    for job in study.jobs:
+        assert job.config.workers == 0  # parallel across jobs, not within one
+        assert job.config.total_steps == 2000
+        assert job.config.m == 150
+
+
+def test_a_study_runs_skips_finished_jobs_and_resumes_interrupted_ones(tmp_path):
+    study = tiny_study(tmp_path / "study")
+    # One job stopped half way, as a Ctrl-C or a lost machine would leave it.
+    first = study.jobs[0]
+    partial = hapg.algos.ALGORITHMS[first.config.algo].from_config(
+        first.config, first.run_dir, verbose=0
+    )
+    partial.learn(900)
+    results = run_study(study, jobs=2)
+    assert [r.status for r in results] == ["done"] * 4
+    assert all(r.num_timesteps >= 2000 for r in results)
+    assert json.loads((tmp_path / "study" / "study.json").read_text())["jobs"][0]["run_dir"] == (
+        first.label
+    )
+    again = run_study(study, jobs=1)
+    assert [r.status for r in again] == ["skipped"] * 4
+    # The resumed job matches the same job run in one go, value for value.
+    fresh = tiny_study(tmp_path / "fresh").jobs[0]
+    assert run_job(fresh).status == "done"
+    assert rows(first.run_dir) == rows(fresh.run_dir)
+
+
+def test_a_folder_with_other_settings_is_refused(tmp_path):
+    study = tiny_study(tmp_path)
+    run_job(study.jobs[0])
+    with pytest.raises(ValueError, match=r"CartPole-hapg-seed0 holds a run with other settings \(m\)"):
+        plan_study(
+            ["CartPole"], ["hapg"], [0], tmp_path, total_steps=2000, settings={**TINY, "m": 200}
+        )
+    # A longer budget continues the same run.
+    plan_study(["CartPole"], ["hapg"], [0], tmp_path, total_steps=5000, settings=TINY)
+
+
+def test_a_failed_job_is_reported_and_the_others_finish(tmp_path):
+    from envs_for_tests import NAN_ENV_ID
+
+    study = plan_study(
+        ["CartPole", NAN_ENV_ID], ["reinforce"], [0], tmp_path, total_steps=1200,
+        settings={"batch_size": 400, "horizon": 50},
+    )  # fmt: skip
+    results = run_study(study, jobs=1)
+    assert [r.status for r in results] == ["done", "failed"]
+    assert "not finite" in (results[1].error or "")
+
+
+def test_unknown_backend_and_bad_job_counts_are_errors(tmp_path):
+    study = tiny_study(tmp_path)
+    with pytest.raises(ValueError, match="backend: expected one of"):
+        run_study(study, backend="slurm")
+    with pytest.raises(ValueError, match="jobs: expected 1 or more"):
+        run_study(study, jobs=0)
+
+
+def test_ray_backend_gives_the_local_backend_numbers(tmp_path):
+    ray = pytest.importorskip("ray", reason="the Ray backend needs the 'ray' extra")
+    local = tiny_study(tmp_path / "local")
+    run_study(local, jobs=2)
+    remote = tiny_study(tmp_path / "ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)  # a local instance
+    try:
+        results = run_study(remote, backend="ray")
+    finally:
+        ray.shutdown()
+    assert [r.status for r in results] == ["done"] * 4
+    for a, b in zip(local.jobs, remote.jobs, strict=True):
+        assert rows(a.run_dir) == rows(b.run_dir)
+        theta_a = hapg.load(a.run_dir).policy.get_params()
+        theta_b = hapg.load(b.run_dir).policy.get_params()
+        assert theta_a.tobytes() == theta_b.tobytes()
