@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,26 +70,27 @@ def plan_study(
     out: str | Path,
     *,
     preset: str | None = None,
-    total_steps: int | None = None,
+    total_steps: int | Mapping[str, int] | None = None,
     settings: dict[str, Any] | None = None,
 ) -> Study:
     """Every (env, algo, seed) job, with its settings checked now rather than mid-study.
 
-    A folder that already holds a run with other settings is an error naming it: resuming it
-    would mix two studies.
+    ``total_steps`` is every run's budget, or a budget per env name (the envs it leaves out,
+    like None, get their preset's). A folder that already holds a run with other settings is
+    an error naming it: resuming it would mix two studies.
     """
     if not envs or not algos or not seeds:
         raise ValueError("compare: expected at least one env, one algorithm and one seed")
     overrides = dict(settings or {})
     overrides.setdefault("workers", 0)  # parallel across jobs, not within one
-    if total_steps is not None:
-        overrides["total_steps"] = total_steps
     study = Study(Path(out))
     for env in envs:
         label = (task_name(env) or env).replace("/", "_")
+        budget = total_steps.get(env) if isinstance(total_steps, Mapping) else total_steps
+        env_overrides = overrides if budget is None else {**overrides, "total_steps": budget}
         for algo in algos:
             for seed in seeds:
-                config = make_config(env, algo, preset=preset, seed=seed, **overrides)
+                config = make_config(env, algo, preset=preset, seed=seed, **env_overrides)
                 run_dir = study.out / f"{label}-{algo}-seed{seed}"
                 _check_same_settings(run_dir, config)
                 study.jobs.append(Job(config, run_dir))

@@ -63,7 +63,9 @@ def test_a_study_runs_skips_finished_jobs_and_resumes_interrupted_ones(tmp_path)
 def test_a_folder_with_other_settings_is_refused(tmp_path):
     study = tiny_study(tmp_path)
     run_job(study.jobs[0])
-    with pytest.raises(ValueError, match=r"CartPole-hapg-seed0 holds a run with other settings \(m\)"):
+    with pytest.raises(
+        ValueError, match=r"CartPole-hapg-seed0 holds a run with other settings \(m\)"
+    ):
         plan_study(
             ["CartPole"], ["hapg"], [0], tmp_path, total_steps=2000, settings={**TINY, "m": 200}
         )

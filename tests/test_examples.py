@@ -39,3 +39,13 @@ def test_train_walker2d(tmp_path):
 
 def test_custom_env(tmp_path):
     assert "PointMass-v0 return" in run_example("custom_env.py", cwd=tmp_path)
+
+
+def test_reproduce_figure1(tmp_path):
+    out = run_example(
+        "reproduce_figure1.py", "--tasks", "CartPole", "--seeds", "2", "--total-steps", "12000",
+        "--out", "study", cwd=tmp_path,
+    )  # fmt: skip
+    assert "CartPole-hapg-seed1: done" in out
+    assert (tmp_path / "study" / "report" / "figure-all.png").exists()
+    assert "## CartPole" in (tmp_path / "study" / "report" / "results.md").read_text()

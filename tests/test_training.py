@@ -217,9 +217,9 @@ def test_diagnostics_do_not_change_the_run(algo, tmp_path):
     """The diagnostics batches come from their own stream and are not counted: θ, the probe
     count and every logged training value are the same with them as without them."""
     plain = _small(algo, tmp_path / "plain").learn(2500)
-    probed = _small(
-        algo, tmp_path / "probed", diagnostics_every=2, diagnostics_probes=300
-    ).learn(2500)
+    probed = _small(algo, tmp_path / "probed", diagnostics_every=2, diagnostics_probes=300).learn(
+        2500
+    )
     assert plain.policy.get_params().tobytes() == probed.policy.get_params().tobytes()
     assert plain.num_timesteps == probed.num_timesteps
     with_diagnostics = _rows(tmp_path / "probed")
