@@ -33,8 +33,8 @@ the machine, or a slow stretch of this VM, lands on both sides of a ratio alike.
    clipped to the bounds when stepped). Worker start-up (process launch, imports, env
    construction) is outside the timed calls and reported separately; the timed call includes
    sending θ, the workers' rollouts, returning the batches and concatenating them. The
-   "env.step share" column is the workers' time inside ``env.step`` over their rollout time
-   (``sampler.last_stats``).
+   "env.step + env.reset share" column is the workers' time inside ``env.step`` and
+   ``env.reset`` over their rollout time (``sampler.last_stats``).
 4. **PyTorch-policy loop** as a peer would write it: one env, a float32 ``nn.Sequential``
    17-64-64-6 tanh MLP and a log-std parameter, under ``torch.no_grad()``; each step converts the
    observation to a tensor, draws ``torch.distributions.Normal(mean, log_std.exp()).sample()``
@@ -46,27 +46,25 @@ Then the share of a training run's wall time spent outside env stepping, defined
 
     share outside = 1 − (Σ_workers env seconds / n_workers) / wall seconds
 
-where the env seconds are what the workers measured around their env calls
-(``sampler.last_stats``): around ``env.step`` alone where hapg's ``RolloutStats`` has
-``env_step_seconds``, around ``env.step`` and ``env.reset`` where it has ``env_seconds`` (the
-output says which; the per-step table below gives env.reset's cost per probe, to convert). It
-is measured two ways: (a) real ``hapg.REINFORCE(...).learn`` and ``hapg.HAPG(...).learn`` runs
-with 2 workers and the paper preset. ``learn`` builds its Sampler internally and does not pass
-it to the callback, so the callback reads it, without changing anything, from ``learn``'s frame
-(``sys._getframe(1).f_locals["sampler"]``) and adds up ``last_stats`` after every iteration;
-each algorithm makes exactly one ``sample`` call per iteration, so nothing is missed. The
-verdict uses the steady state (from the end of iteration 1 to the end of the run), and the
-whole ``learn`` call, worker start-up included, is shown beside it (and, where hapg has
-``Algorithm.timings``, hapg's own whole-call figure from it). (b) The same REINFORCE
-and HAPG iterations rebuilt from hapg's public pieces (Sampler, discounted_returns, the linear
-baseline, policy_gradient / hapg_correction, Adam / the normalized step), which split the wall
-time into env time, the workers' loop outside it, waiting for the slower worker, the
-parent's side of ``sample`` (IPC and concatenation) and the parts of the update in the main
-process (while the workers wait).
+where the env seconds are what the workers measured around their ``env.step`` and
+``env.reset`` calls (``RolloutStats.env_seconds``). It is measured two ways: (a) real
+``hapg.REINFORCE(...).learn`` and ``hapg.HAPG(...).learn`` runs with 2 workers and the paper
+preset. After every iteration the callback reads ``algo.last_log``, where ``learn`` records
+that iteration's ``time/env_seconds`` (the workers' mean time inside env.step + env.reset,
+Σ_workers / n_workers), and notes the time. The verdict uses the steady state (from the end of
+iteration 1 to the end of the run), and the whole ``learn`` call, worker start-up included, is
+shown beside it, with hapg's own whole-call figure from ``algo.timings`` (``env_seconds`` over
+``wall_seconds``). (b) The same REINFORCE and HAPG iterations rebuilt from hapg's public
+pieces (Sampler, discounted_returns, the linear baseline, policy_gradient / hapg_correction,
+Adam / the normalized step), which split the wall time into env time, the workers' loop
+outside it, waiting for the slower worker, the parent's side of ``sample`` (IPC and
+concatenation) and the parts of the update in the main process (while the workers wait).
 
 Last, where a probe's time goes inside the sampler's loop: ``hapg.sampling.rollout`` itself in
-this process (uninstrumented), and an instrumented copy of its per-step loop with a
-``perf_counter`` around each statement (timer cost subtracted), on the same env and policy.
+this process (uninstrumented), and an instrumented copy of its per-step loop for a Gaussian
+policy (the observation row write, one ``sample_into`` call that draws the action, writes its
+row and returns it clipped for the env, ``env.step``, the reward write) with a ``perf_counter``
+around each statement (timer cost subtracted), on the same env and policy.
 
 Targets (the issue's), printed as PASS/FAIL, which never change the exit status: the sampler
 with 2 workers at ≥ 1.6× the single random-action env and ≥ 2× the PyTorch-policy loop (torch
@@ -80,7 +78,6 @@ own); a training measurement timed under more than 0.2 cores of other load is re
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import os
 import platform
@@ -96,6 +93,7 @@ import mujoco
 import numpy as np
 
 import hapg
+from hapg.algos import Algorithm
 from hapg.baselines import LinearFeatureBaseline
 from hapg.estimators import hapg_correction, policy_gradient
 from hapg.optimizers import Adam
@@ -110,18 +108,6 @@ TARGET_SHARE_OUTSIDE = 0.10
 SEED = 0
 #: Cores used by other processes above which a timing is flagged.
 LOAD_LIMIT = 0.2
-
-# What the workers' env timer covers. hapg's RolloutStats has had it as ``env_step_seconds``
-# (around env.step only) and as ``env_seconds`` (around env.step and env.reset); the benchmark
-# reads whichever this checkout has and says which.
-_STATS_FIELDS = {f.name for f in dataclasses.fields(RolloutStats)}
-ENV_FIELD = "env_step_seconds" if "env_step_seconds" in _STATS_FIELDS else "env_seconds"
-ENV_TIME = "env.step" if ENV_FIELD == "env_step_seconds" else "env.step + env.reset"
-
-
-def env_time(stats: RolloutStats) -> float:
-    """A worker's seconds inside the env (see ENV_TIME) during one call."""
-    return float(getattr(stats, ENV_FIELD))
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,7 +225,7 @@ class Run:
     probes: int
     seconds: float
     episodes: int
-    env_seconds: float = float("nan")  # sampler rows: Σ over workers of env_time()
+    env_seconds: float = float("nan")  # sampler rows: Σ over workers of env.step + env.reset
     worker_seconds: float = float("nan")  # sampler rows: Σ over workers
 
 
@@ -378,7 +364,7 @@ class SamplerRow:
             batch.n_steps,
             seconds,
             batch.n_trajectories,
-            sum(env_time(s) for s in stats),
+            sum(s.env_seconds for s in stats),
             sum(s.total_seconds for s in stats),
         )
 
@@ -447,11 +433,11 @@ class LearnShare:
     learn_seconds: float
     first_mark: float  # seconds from the learn call to the end of iteration 1
     steady_wall: float
-    steady_env: float  # Σ_workers env-step seconds / n_workers, iterations 2..k
+    steady_env: float  # Σ of the iterations' time/env_seconds, iterations 2..k
     total_env: float  # the same over all iterations
     steady_probes: int
     other_load: float
-    hapg_share: float  # 1 − env / wall from Algorithm.timings (NaN where hapg has none)
+    hapg_share: float  # 1 − env_seconds / wall_seconds from algo.timings
 
     @property
     def steady_share(self) -> float:
@@ -462,31 +448,24 @@ class LearnShare:
         return 1.0 - self.total_env / self.learn_seconds
 
 
-def measure_learn(algo_cls: type, env_id: str, total: int, workers: int) -> LearnShare | str:
-    """A real ``learn`` run; the callback reads the sampler from learn's frame (read-only)."""
+def measure_learn(
+    algo_cls: type[Algorithm], env_id: str, total: int, workers: int
+) -> LearnShare | str:
+    """A real ``learn`` run; after each iteration the callback reads the time/env_seconds that
+    learn recorded in ``algo.last_log``."""
     start = time.perf_counter()
     algo = algo_cls(env_id, seed=SEED, verbose=0, workers=workers)
     construct = time.perf_counter() - start
     marks: list[tuple[float, float, int]] = []  # (time, env seconds / n_workers, probes so far)
-    problem: list[str] = []
 
-    def callback(a: Any) -> bool | None:
-        now = time.perf_counter()
-        sampler = sys._getframe(1).f_locals.get("sampler")
-        if not isinstance(sampler, Sampler):
-            problem.append("learn's frame has no local `sampler`; the frame peek needs updating")
-            return False
-        env_seconds = sum(env_time(s) for s in sampler.last_stats)
-        marks.append((now, env_seconds / max(sampler.n_workers, 1), a.num_timesteps))
-        return None
+    def callback(a: Algorithm) -> None:
+        marks.append((time.perf_counter(), a.last_log["time/env_seconds"], a.num_timesteps))
 
     start = time.perf_counter()
     load = ForeignLoad()
     with load:
         algo.learn(total, callback=callback)
     learn_seconds = time.perf_counter() - start
-    if problem:
-        return problem[0]
     if len(marks) < 2:
         return f"only {len(marks)} iteration(s); raise --train-steps"
     return LearnShare(
@@ -501,21 +480,13 @@ def measure_learn(algo_cls: type, env_id: str, total: int, workers: int) -> Lear
         total_env=sum(m[1] for m in marks),
         steady_probes=marks[-1][2] - marks[0][2],
         other_load=load.cores,
-        hapg_share=_timings_share(getattr(algo, "timings", None)),
+        hapg_share=1.0 - algo.timings["env_seconds"] / algo.timings["wall_seconds"],
     )
 
 
-def _timings_share(timings: dict[str, float] | None) -> float:
-    """1 − env / wall from hapg's own ``Algorithm.timings`` of the last learn call, if any."""
-    if not timings or "wall_seconds" not in timings:
-        return float("nan")
-    env = timings.get("env_seconds", timings.get("env_step_seconds"))
-    return float("nan") if env is None else 1.0 - env / timings["wall_seconds"]
-
-
 REPLICA_PHASES = (
-    f"{ENV_TIME} (Σ_workers / n_workers)",
-    f"workers' rollout outside {ENV_TIME} (Σ_workers / n_workers)",
+    "env.step + env.reset (Σ_workers / n_workers)",
+    "workers' rollout outside env.step + env.reset (Σ_workers / n_workers)",
     "waiting for the slower worker (max − mean rollout)",
     "parent side of sample (θ out, batch back, concat)",
     "update: returns, baseline.predict, centring",
@@ -602,8 +573,8 @@ def measure_replica(env_id: str, algo: str, total: int, workers: int) -> Replica
             for name, seconds in zip(
                 REPLICA_PHASES,
                 (
-                    sum(env_time(s) for s in stats) / n_w,
-                    sum(s.total_seconds - env_time(s) for s in stats) / n_w,
+                    sum(s.env_seconds for s in stats) / n_w,
+                    sum(s.total_seconds - s.env_seconds for s in stats) / n_w,
                     max(totals) - sum(totals) / n_w,
                     (t1 - t0) - max(totals),
                     t2 - t1,
@@ -629,19 +600,19 @@ def measure_replica(env_id: str, algo: str, total: int, workers: int) -> Replica
 
 SEGMENTS = (
     "obs_buf[n+h] = obs",
-    "policy.sample(obs, rng)",
-    "act_buf[n+h] = action",
-    "np.minimum(np.maximum(a, low), high)",
+    "gaussian.sample_into(obs, rng, act_buf[n+h], low, high)",
     "env.step(env_action)",
     "rew_buf[n+h] = reward; done check",
     "env.reset (per probe)",
 )
+SEG_STEP, SEG_RESET = SEGMENTS[2], SEGMENTS[4]
 
 
 def instrumented_rollout(
     env: gym.Env, policy: hapg.GaussianMLPPolicy, horizon: int, n_probes: int, seed: int
 ) -> tuple[dict[str, float], int]:
-    """rollout()'s per-step loop (no direction) with a perf_counter around each statement."""
+    """rollout()'s per-step loop (Gaussian policy, no direction) with a perf_counter around each
+    statement."""
     clock = time.perf_counter
     noise_rng = np.random.default_rng(seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -654,24 +625,20 @@ def instrumented_rollout(
     while n < n_probes:
         t0 = clock()
         obs, _ = env.reset()
-        acc[SEGMENTS[6]] += clock() - t0
+        acc[SEG_RESET] += clock() - t0
         for h in range(horizon):
             t0 = clock()
             obs_buf[n + h] = obs
             t1 = clock()
-            action = policy.sample(obs_buf[n + h], noise_rng)
+            env_action = policy.sample_into(obs_buf[n + h], noise_rng, act_buf[n + h], low, high)
             t2 = clock()
-            act_buf[n + h] = action
-            t3 = clock()
-            env_action = np.minimum(np.maximum(action, low), high)
-            t4 = clock()
             obs, reward, terminated, truncated, _ = env.step(env_action)
-            t5 = clock()
+            t3 = clock()
             rew_buf[n + h] = reward
             done = terminated or truncated
-            t6 = clock()
-            marks = (t0, t1, t2, t3, t4, t5, t6)
-            for name, a, b in zip(SEGMENTS[:6], marks[:-1], marks[1:], strict=True):
+            t4 = clock()
+            marks = (t0, t1, t2, t3, t4)
+            for name, a, b in zip(SEGMENTS[:-1], marks[:-1], marks[1:], strict=True):
                 acc[name] += b - a
             if done:
                 break
@@ -695,7 +662,7 @@ def timer_cost() -> float:
 class Breakdown:
     per_step: dict[str, float]  # µs per probe, timer cost subtracted
     rollout_total: float  # µs per probe, rollout() uninstrumented
-    rollout_env: float  # µs per probe inside env.step, rollout() uninstrumented
+    rollout_env: float  # µs per probe inside env.step + env.reset, rollout() uninstrumented
     timer: float  # µs per perf_counter read
 
 
@@ -714,14 +681,14 @@ def measure_breakdown(env_id: str, horizon: int, hidden: tuple[int, ...], n: int
             env, policy, horizon, n, theta, None, np.random.SeedSequence(SEED, spawn_key=(r,))
         )
         totals.append(stats.total_seconds / batch.n_steps * 1e6)
-        envs.append(env_time(stats) / batch.n_steps * 1e6)
+        envs.append(stats.env_seconds / batch.n_steps * 1e6)
         acc, steps = instrumented_rollout(env, policy, horizon, n, SEED + r)
         for name in SEGMENTS:
             per_step[name].append(max(0.0, acc[name] / steps * 1e6))
     env.close()
     # Each segment is bracketed by two reads: one read's cost lands inside it.
     medians = {
-        name: statistics.median(v) - (timer * 1e6 if name != SEGMENTS[6] else 0.0)
+        name: statistics.median(v) - (timer * 1e6 if name != SEG_RESET else 0.0)
         for name, v in per_step.items()
     }
     return Breakdown(medians, statistics.median(totals), statistics.median(envs), timer * 1e6)
@@ -900,15 +867,15 @@ def main(argv: Sequence[str] | None = None) -> None:
             "µs/probe",
             "range over repeats",
             "mean episode",
-            f"{ENV_TIME} share",
+            "env.step + env.reset share",
             "other load",
         ],
         table,
     )
     print(
         "\nmean episode = probes per episode (short episodes mean more resets per probe); "
-        f"{ENV_TIME} share = workers' time inside {ENV_TIME} over their rollout time; other "
-        "load = cores used by other processes while the row was timed."
+        "env.step + env.reset share = workers' time inside env.step and env.reset over their "
+        "rollout time; other load = cores used by other processes while the row was timed."
     )
 
     def ratio(a: Row, b: Row) -> tuple[float, float, float]:
@@ -946,8 +913,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     print("\n## Share of training wall time outside env stepping\n")
     print(
         "share outside = 1 − (Σ_workers env seconds / n_workers) / wall seconds, with the env "
-        f"seconds the workers' own perf_counter time around {ENV_TIME} (sampler.last_stats, "
-        f"RolloutStats.{ENV_FIELD} in this checkout)."
+        "seconds the workers' own perf_counter time around env.step + env.reset "
+        "(RolloutStats.env_seconds; learn records each iteration's mean over the workers as "
+        "time/env_seconds)."
     )
     learns: list[LearnShare] = []
     for cls in (hapg.REINFORCE, hapg.HAPG):
@@ -987,7 +955,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     f"{x.steady_env:.2f} s",
                     f"{x.steady_share:.1%}",
                     f"{x.total_share:.1%}",
-                    "n/a" if np.isnan(x.hapg_share) else f"{x.hapg_share:.1%}",
+                    f"{x.hapg_share:.1%}",
                     f"{x.other_load:.2f}",
                 ]
                 for x in learns
@@ -996,9 +964,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(
             "\nsteady = from the end of iteration 1 to the end of the last iteration (worker "
             "start-up and the first batch excluded); whole-learn = the learn call, which starts "
-            "and stops the workers; hapg's timings (Algorithm.timings, where it exists) cover "
-            "the same call. The sampler is read from learn's frame by the callback, which "
-            "hapg does not hand it."
+            "and stops the workers; hapg's timings (algo.timings, env_seconds / wall_seconds) "
+            "cover the same call, timed inside it. Each iteration's env time is the "
+            "time/env_seconds that learn records in algo.last_log, read by the callback."
         )
     replicas = [
         least_loaded(
@@ -1064,11 +1032,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     physics = 1e6 / floor_row.rate + rne
     print(
         f"\nhapg.sampling.rollout uninstrumented: {br.rollout_total:.1f} µs/probe, of which "
-        f"{br.rollout_env:.1f} inside {ENV_TIME} ({br.rollout_env / br.rollout_total:.1%}); the "
-        f"loop outside {ENV_TIME} costs {br.rollout_total - br.rollout_env:.2f} µs/probe (the "
-        "per-step statements, per-call set-up and batch copy"
-        f"{', env.reset' if ENV_FIELD == 'env_step_seconds' else ''}). Timer cost {br.timer * 1e3:.0f} ns per read, "
-        f"subtracted once per segment. env.step = {br.per_step[SEGMENTS[4]]:.1f} µs here against "
+        f"{br.rollout_env:.1f} inside env.step + env.reset "
+        f"({br.rollout_env / br.rollout_total:.1%}); the loop outside them costs "
+        f"{br.rollout_total - br.rollout_env:.2f} µs/probe (the per-step statements, per-call "
+        f"set-up and batch copy). Timer cost {br.timer * 1e3:.0f} ns per read, subtracted once "
+        f"per segment. env.step = {br.per_step[SEG_STEP]:.1f} µs here against "
         f"{physics:.1f} µs of physics (mj_step x frame_skip + mj_rnePostConstraint, row 1 "
         "conditions): the rest is Gymnasium's Python (wrappers, observation, reward, info dict)."
     )
@@ -1104,21 +1072,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     print("\n## Notes\n")
     print(
         "- Everything runs at the initial policy (σ = 1, clipped), whose episodes end after "
-        "~20 steps: an env.reset every ~20 probes, "
-        + (
-            "counted outside env stepping"
-            if ENV_FIELD == "env_step_seconds"
-            else "counted as env time here (hapg's timer includes it)"
-        )
-        + f" and costing {br.per_step[SEGMENTS[6]]:.1f} µs per probe (table above). Later in "
-        "training episodes grow towards the horizon; resets then vanish, but a worker's "
-        "overshoot past its share (it finishes the trajectory in flight) grows towards H."
+        "~20 steps: an env.reset every ~20 probes, counted as env time here (hapg's timer "
+        f"includes it) and costing {br.per_step[SEG_RESET]:.1f} µs per probe (table above). "
+        "Later in training episodes grow towards the horizon; resets then vanish, but a "
+        "worker's overshoot past its share (it finishes the trajectory in flight) grows "
+        "towards H."
     )
     print(
-        f"- The share metric counts everything but the workers' {ENV_TIME} time as outside: "
-        f"{'env.reset, ' if ENV_FIELD == 'env_step_seconds' else ''}policy.sample, clipping, "
-        "buffer writes, IPC, waiting for the slower worker and the whole update in the main "
-        "process (during which the workers idle). A faster env makes it worse, not better; "
+        "- The share metric counts everything but the workers' env.step + env.reset time as "
+        "outside: sample_into (draw, action row, clipping), the other buffer writes, IPC, "
+        "waiting for the slower worker and the whole update in the main process (during "
+        "which the workers idle). A faster env makes it worse, not better; "
         "CPU taken from a worker during an env call (another process, a spinning thread) "
         "counts as env time and hides from it."
     )
