@@ -48,6 +48,10 @@ class RunConfig:
     """HAPG: |M|, probes of each inner batch."""
     epoch_length: int = 10
     """HAPG: p, iterations per epoch (one large batch, then p − 1 corrected ones)."""
+    restart_noise: float = 0.0
+    """HAPG: κ. 0 (the default) is Algorithm 1 as printed: a new epoch every p iterations. With
+    κ > 0 an epoch also ends as soon as the estimated standard error of g_t exceeds κ‖g_t‖
+    (hapg's variance-triggered restart; see :class:`hapg.HAPG`)."""
     workers: int = 2
     """Sampler worker processes (0 samples in the main process). Part of the seed's meaning."""
     checkpoint_every: int = 10
@@ -87,6 +91,8 @@ class RunConfig:
             raise ValueError(f"checkpoint_every: expected 1 or more, got {self.checkpoint_every}")
         if self.workers < 0:
             raise ValueError(f"workers: expected 0 or more, got {self.workers}")
+        if not self.restart_noise >= 0.0:
+            raise ValueError(f"restart_noise: expected 0 (off) or more, got {self.restart_noise}")
         if not self.lr > 0.0:
             raise ValueError(f"lr: expected a positive step size, got {self.lr}")
         if not self.init_std > 0.0:

@@ -96,10 +96,14 @@ def test_bad_settings_are_named():
         hapg.HAPG("NoSuchEnv-v3")
 
 
-@pytest.mark.parametrize("algo", [hapg.HAPG, hapg.REINFORCE])
-def test_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path, algo):
-    straight = _small(algo, tmp_path / "straight").learn(4000)
-    _small(algo, tmp_path / "split").learn(1500)
+@pytest.mark.parametrize(
+    ("algo", "settings"),
+    [(hapg.HAPG, {}), (hapg.HAPG, {"restart_noise": 0.5}), (hapg.REINFORCE, {})],
+    ids=["hapg", "hapg-restarts", "reinforce"],
+)
+def test_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path, algo, settings):
+    straight = _small(algo, tmp_path / "straight", **settings).learn(4000)
+    _small(algo, tmp_path / "split", **settings).learn(1500)
     resumed = hapg.load(tmp_path / "split")
     resumed.verbose = 0
     resumed.learn(4000)
@@ -263,3 +267,44 @@ def test_diagnostics_compare_the_estimate_with_a_fresh_batch_at_the_same_theta()
     assert seen["log"]["diagnostics/cosine"] == pytest.approx(cosine, rel=1e-12)
     assert seen["log"]["diagnostics/relative_error"] == pytest.approx(relative, rel=1e-12)
     assert abs(cosine) < 0.999  # an independent batch: not the estimate's own batch again
+
+
+def _epoch_starts(run_dir: Path) -> list[str]:
+    return [row["train/epoch_start"] for row in _rows(run_dir)]
+
+
+def test_restarts_follow_the_noise_bound(tmp_path):
+    """κ → ∞ never ends an epoch early (epochs of p, as Algorithm 1); κ → 0 ends every one."""
+    plain = _small(hapg.HAPG, tmp_path / "plain").learn(6000)
+    _small(hapg.HAPG, tmp_path / "never", restart_noise=1e12).learn(6000)
+    _small(hapg.HAPG, tmp_path / "always", restart_noise=1e-12).learn(6000)
+    p = plain.config.epoch_length
+    starts = _epoch_starts(tmp_path / "plain")
+    assert starts == [str(int(i % p == 0)) for i in range(len(starts))]
+    never = _epoch_starts(tmp_path / "never")
+    assert never == starts[: len(never)]
+    assert set(_epoch_starts(tmp_path / "always")) == {"1"}
+    noise = [float(r["train/estimate_relative_noise"]) for r in _rows(tmp_path / "never")]
+    assert all(0 < x < float("inf") for x in noise)
+
+
+def test_split_half_variance_estimates_the_variance_of_the_mean():
+    """For n i.i.d. terms x_j ~ N(μ, σ²I_d), the halves' difference has ‖x̄_A − x̄_B‖² /
+    (σ²(1/n_A + 1/n_B)) ~ χ²_d, so the estimate of tr Cov(x̄) = dσ²/n is within
+    1 ± 5·sqrt(2/d) of it but for a 5-sigma event (d = 4000: ±11 %)."""
+    from hapg.algos.hapg import _mean_and_variance
+    from hapg.batch import Batch
+
+    rng = np.random.default_rng(0)
+    d, sigma = 4000, 0.3
+    for n in (2, 3, 10, 101):
+        terms = rng.normal(1.0, sigma, size=(n, d))
+        lengths = np.ones(n, dtype=np.int64)
+        batch = Batch(np.zeros((n, 1)), np.zeros((n, 1)), np.zeros(n), lengths, np.zeros(n, bool))
+        mean, variance = _mean_and_variance(batch, lambda rows, x=terms: x[rows].sum(axis=0))
+        np.testing.assert_allclose(mean, terms.mean(axis=0), rtol=1e-13)
+        assert abs(variance / (d * sigma**2 / n) - 1) < 5 * np.sqrt(2 / d)
+    one = Batch(
+        np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.ones(1, np.int64), np.zeros(1, bool)
+    )
+    assert _mean_and_variance(one, lambda rows: np.ones(3))[1] == np.inf
