@@ -3,8 +3,10 @@
     hapg compare --envs CartPole Swimmer-v5 --algos hapg reinforce --seeds 10 --out DIR
     hapg plot DIR
 
-Each job is one training run in its own folder, ``DIR/<task>-<algo>-seed<seed>``, exactly as
-``hapg train`` writes it. A job whose checkpoint has reached its budget is skipped; one with
+Each job is one training run in its own folder, ``DIR/<task>-<method>-seed<seed>``, exactly
+as ``hapg train`` writes it; the method is the algorithm, with hapg's named option when it is
+on (:func:`hapg.config.method_name`), so that a study of HAPG with and without it can share a
+folder. A job whose checkpoint has reached its budget is skipped; one with
 an earlier checkpoint is resumed from it, so re-running an interrupted study finishes it.
 
 A job's numbers depend only on its settings (:class:`~hapg.config.RunConfig`, seed included),
@@ -91,7 +93,7 @@ def plan_study(
         for algo in algos:
             for seed in seeds:
                 config = make_config(env, algo, preset=preset, seed=seed, **env_overrides)
-                run_dir = study.out / f"{label}-{algo}-seed{seed}"
+                run_dir = study.out / f"{label}-{config.method}-seed{seed}"
                 _check_same_settings(run_dir, config)
                 study.jobs.append(Job(config, run_dir))
     return study

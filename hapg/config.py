@@ -10,6 +10,12 @@ from hapg.returns import PSI_KINDS
 ALGOS = ("hapg", "reinforce")
 
 
+def method_name(algo: str, restart_noise: float = 0.0) -> str:
+    """The name under which studies file and report a run: its algorithm, with hapg's named
+    option when it is on ("hapg-restart0.5" for HAPG with ``restart_noise=0.5``)."""
+    return f"{algo}-restart{restart_noise:g}" if algo == "hapg" and restart_noise > 0 else algo
+
+
 @dataclass
 class RunConfig:
     """Everything that decides a run's numbers. Presets fill it (hapg.presets)."""
@@ -99,6 +105,11 @@ class RunConfig:
             raise ValueError(f"init_std: expected a positive number, got {self.init_std}")
         if any(h < 1 for h in self.hidden_sizes):
             raise ValueError(f"hidden_sizes: expected positive widths, got {self.hidden_sizes}")
+
+    @property
+    def method(self) -> str:
+        """See :func:`method_name`."""
+        return method_name(self.algo, self.restart_noise)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values."""

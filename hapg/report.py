@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from hapg import stats
+from hapg.config import method_name
 from hapg.presets import TABLE_1, task_name
 
 __all__ = [
@@ -208,6 +209,8 @@ def _read_run(folder: Path) -> Run:
     try:
         config = json.loads(config_path.read_text())["config"]
         env, algo, seed = config["env"], config["algo"], config["seed"]
+        if isinstance(algo, str):
+            algo = method_name(algo, float(config.get("restart_noise", 0.0)))
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as error:
         raise ValueError(
             f"{config_path}: expected JSON with config.env, config.algo and config.seed "

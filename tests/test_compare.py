@@ -109,3 +109,17 @@ def test_ray_backend_gives_the_local_backend_numbers(tmp_path):
         theta_a = hapg.load(a.run_dir).policy.get_params()
         theta_b = hapg.load(b.run_dir).policy.get_params()
         assert theta_a.tobytes() == theta_b.tobytes()
+
+
+def test_hapg_with_restarts_is_filed_and_reported_as_its_own_method(tmp_path):
+    from hapg.report import find_runs
+
+    plain = plan_study(["CartPole"], ["hapg"], [0], tmp_path, total_steps=1500, settings=TINY)
+    restarts = plan_study(
+        ["CartPole"], ["hapg"], [0], tmp_path, total_steps=1500,
+        settings={**TINY, "restart_noise": 0.5},
+    )  # fmt: skip
+    assert [j.label for j in restarts.jobs] == ["CartPole-hapg-restart0.5-seed0"]
+    run_study(plain, jobs=1)
+    run_study(restarts, jobs=1)
+    assert sorted(run.algo for run in find_runs(tmp_path)) == ["hapg", "hapg-restart0.5"]
