@@ -170,9 +170,7 @@ def run_study(
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs: expected 1 or more, got {jobs}")
     study.out.mkdir(parents=True, exist_ok=True)
-    (study.out / "study.json").write_text(
-        json.dumps({"jobs": [_job_record(j) for j in study.jobs]}, indent=2) + "\n"
-    )
+    _record_jobs(study)
     report = on_result or (lambda result: None)
     if backend == "ray":
         results = _run_ray(study.jobs, address, report)
@@ -182,8 +180,21 @@ def run_study(
     return sorted(results, key=lambda r: order[r.label])
 
 
-def _job_record(job: Job) -> dict[str, Any]:
-    return {"run_dir": job.run_dir.name, "config": job.config.to_dict()}
+def _record_jobs(study: Study) -> None:
+    """Add the study's jobs to DIR/study.json, which lists every job ever run into DIR (two
+    studies can share a folder, e.g. HAPG with and without an option)."""
+    path = study.out / "study.json"
+    jobs: dict[str, Any] = {}
+    if path.exists():
+        try:
+            jobs = {job["run_dir"]: job["config"] for job in json.loads(path.read_text())["jobs"]}
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not a study record ({e})") from None
+    jobs |= {job.run_dir.name: job.config.to_dict() for job in study.jobs}
+    records = [{"run_dir": name, "config": config} for name, config in sorted(jobs.items())]
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"jobs": records}, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def _run_local(

@@ -49,9 +49,8 @@ def test_a_study_runs_skips_finished_jobs_and_resumes_interrupted_ones(tmp_path)
     results = run_study(study, jobs=2)
     assert [r.status for r in results] == ["done"] * 4
     assert all(r.num_timesteps >= 2000 for r in results)
-    assert json.loads((tmp_path / "study" / "study.json").read_text())["jobs"][0]["run_dir"] == (
-        first.label
-    )
+    recorded = json.loads((tmp_path / "study" / "study.json").read_text())["jobs"]
+    assert sorted(job["run_dir"] for job in recorded) == sorted(j.label for j in study.jobs)
     again = run_study(study, jobs=1)
     assert [r.status for r in again] == ["skipped"] * 4
     # The resumed job matches the same job run in one go, value for value.
@@ -123,3 +122,8 @@ def test_hapg_with_restarts_is_filed_and_reported_as_its_own_method(tmp_path):
     run_study(plain, jobs=1)
     run_study(restarts, jobs=1)
     assert sorted(run.algo for run in find_runs(tmp_path)) == ["hapg", "hapg-restart0.5"]
+    recorded = json.loads((tmp_path / "study.json").read_text())["jobs"]
+    assert [job["run_dir"] for job in recorded] == [
+        "CartPole-hapg-restart0.5-seed0",
+        "CartPole-hapg-seed0",
+    ]
