@@ -288,23 +288,48 @@ def test_restarts_follow_the_noise_bound(tmp_path):
     assert all(0 < x < float("inf") for x in noise)
 
 
+class _SumPolicy:
+    """Stands in for a policy whose per-step gradient term is the step's observation row."""
+
+    def grad(self, obs, actions, weights):
+        return (weights[:, None] * obs).sum(axis=0)
+
+
 def test_split_half_variance_estimates_the_variance_of_the_mean():
-    """For n i.i.d. terms x_j ~ N(μ, σ²I_d), the halves' difference has ‖x̄_A − x̄_B‖² /
-    (σ²(1/n_A + 1/n_B)) ~ χ²_d, so the estimate of tr Cov(x̄) = dσ²/n is within
-    1 ± 5·sqrt(2/d) of it but for a 5-sigma event (d = 4000: ±11 %)."""
-    from hapg.algos.hapg import _mean_and_variance
+    """For n i.i.d. terms x_j ~ N(μ, σ²I_d), ‖x̄_A − x̄_B‖² / (σ²(1/n_A + 1/n_B)) ~ χ²_d, so
+    the estimate of tr Cov(x̄) = dσ²/n is within 1 ± 5·sqrt(2/d) of it but for a 5-sigma
+    event (d = 4000: ±11 %)."""
+    from hapg.algos.hapg import _mean_and_half_variance
     from hapg.batch import Batch
 
     rng = np.random.default_rng(0)
     d, sigma = 4000, 0.3
     for n in (2, 3, 10, 101):
-        terms = rng.normal(1.0, sigma, size=(n, d))
-        lengths = np.ones(n, dtype=np.int64)
-        batch = Batch(np.zeros((n, 1)), np.zeros((n, 1)), np.zeros(n), lengths, np.zeros(n, bool))
-        mean, variance = _mean_and_variance(batch, lambda rows, x=terms: x[rows].sum(axis=0))
+        terms = rng.normal(1.0, sigma, size=(n, d))  # one-step trajectories, one term each
+        ones = np.ones(n, dtype=np.int64)
+        batch = Batch(terms, np.zeros((n, 1)), np.zeros(n), ones, np.zeros(n, bool))
+        mean, variance = _mean_and_half_variance(_SumPolicy(), batch, np.ones(n))
         np.testing.assert_allclose(mean, terms.mean(axis=0), rtol=1e-13)
         assert abs(variance / (d * sigma**2 / n) - 1) < 5 * np.sqrt(2 / d)
-    one = Batch(
-        np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.ones(1, np.int64), np.zeros(1, bool)
-    )
-    assert _mean_and_variance(one, lambda rows: np.ones(3))[1] == np.inf
+
+
+def test_pooled_correction_spread_estimates_the_variance_of_their_sum():
+    """S batch means Δ̄_s of n_s i.i.d. N(μ, σ²I_d) terms: Σ_s n_s‖Δ̄_s − D‖² ~ σ²χ²_{d(S−1)},
+    so σ̂² is within 1 ± 5·sqrt(2/(d(S−1))) of dσ², and V = V₀ + σ̂² Σ 1/n_s; with one batch
+    there is no estimate yet and V = V₀. Batches of one trajectory count like any other."""
+    from hapg.algos.hapg import _CorrectionSpread
+
+    rng = np.random.default_rng(1)
+    d, sigma, start = 3000, 0.2, 0.7
+    counts = [1, 1, 4, 1, 9, 2]
+    spread = _CorrectionSpread(d, start)
+    for i, n in enumerate(counts):
+        spread.add(rng.normal(0.5, sigma / np.sqrt(n), size=d), n)
+        if i == 0:
+            assert spread.variance() == start
+    expected = d * sigma**2
+    sigma2 = (spread.variance() - start) / sum(1 / n for n in counts)
+    assert abs(sigma2 / expected - 1) < 5 * np.sqrt(2 / (d * (len(counts) - 1)))
+    copy = _CorrectionSpread(d)
+    copy.set_state(spread.get_state())
+    assert copy.variance() == spread.variance()

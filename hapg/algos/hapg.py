@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -10,7 +9,7 @@ from numpy.typing import NDArray
 
 from hapg.algos.base import Algorithm
 from hapg.batch import Batch
-from hapg.estimators import hapg_correction, policy_gradient
+from hapg.estimators import Policy, hapg_correction, policy_gradient
 from hapg.logger import Logger
 from hapg.sampling import Sampler
 
@@ -36,13 +35,17 @@ class HAPG(Algorithm):
 
     **Variance-triggered restarts** (``restart_noise=κ > 0``; hapg's option, not the paper's).
     g_t is unbiased, but its error is a sum of independent terms, g_t − ∇J(θ_t) =
-    (g_{t₀} − ∇J(θ_{t₀})) + Σ_s (Δ_s − E Δ_s), so its variance V_t is the sum of their variances,
-    and grows through the epoch (the bound behind the paper's Lemma on ‖g_t − ∇J‖²). Each term's
-    variance is estimated from its own batch: with the batch's trajectories cut into two halves
-    of n_A and n_B with means x̄_A and x̄_B, E‖x̄_A − x̄_B‖² = σ²(1/n_A + 1/n_B) for
-    σ² = tr Cov of one trajectory's term, and the batch mean's variance is σ²/n. The epoch ends
-    (the next iteration takes a fresh |M0| batch) as soon as √V_t > κ‖g_t‖, and after p
-    iterations at the latest. κ = 0.5 keeps g_t's relative error below about one half.
+    (g_{t₀} − ∇J(θ_{t₀})) + Σ_s (Δ̄_s − E Δ̄_s), so its variance V_t (the trace of its
+    covariance) is the sum of theirs, and grows through the epoch. hapg estimates it from the
+    epoch's own batches: the large batch's share from the difference of its two halves (means
+    x̄_A, x̄_B of n_A, n_B trajectories: E‖x̄_A − x̄_B‖² = σ²(1/n_A + 1/n_B)), and the
+    corrections' from the spread of the epoch's inner-batch means Δ̄_s (n_s trajectories each):
+    σ̂² = Σ_s n_s ‖Δ̄_s − D‖² / (S − 1), D their weighted mean, so that V_t = V_{t₀} +
+    σ̂² Σ_s 1/n_s. Pooling over the epoch works for inner batches of a single trajectory (Table
+    1's |M| is often one horizon); it overstates σ² by the spread of the true E Δ_s, so it errs
+    towards restarting. The epoch ends, and the next iteration takes a fresh |M0| batch, as
+    soon as √V_t > κ‖g_t‖, and after p iterations at the latest. κ = 0.5 keeps g_t's relative
+    error near one half or below.
     """
 
     name = "hapg"
@@ -52,7 +55,7 @@ class HAPG(Algorithm):
         self.theta_prev = np.zeros(d)  # θ_{t−1}
         self.estimate = np.zeros(d)  # g_{t−1}, the running gradient estimate
         self.epoch_iteration = 0  # iterations since the epoch's large batch (0: take one now)
-        self.estimate_variance = 0.0  # V_{t−1}, for restart_noise
+        self.spread = _CorrectionSpread(d)  # for restart_noise
 
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
         c = self.config
@@ -62,56 +65,40 @@ class HAPG(Algorithm):
             batch = sampler.sample(c.m0, theta)
             weights, returns = self._weights(batch, center=c.center_adv)
             if c.restart_noise > 0.0:
-                estimate, variance = _mean_and_variance(
-                    batch, lambda rows: self.policy.grad(*_rows(batch, weights, rows))
-                )
+                estimate, start_variance = _mean_and_half_variance(self.policy, batch, weights)
+                self.spread = _CorrectionSpread(len(estimate), start_variance)
             else:
-                estimate, variance = policy_gradient(self.policy, batch, weights), 0.0
+                estimate = policy_gradient(self.policy, batch, weights)
             correction_norm = 0.0
         else:
             direction = theta - self.theta_prev
             batch = sampler.sample(c.m, self.theta_prev, direction)
             weights, returns = self._weights(batch, center=c.center_adv)
-            if c.restart_noise > 0.0:
-                correction, variance = _mean_and_variance(
-                    batch,
-                    lambda rows: self.policy.hapg_correction(
-                        *_rows(batch, weights, rows),
-                        batch.lengths[rows],
-                        self.theta_prev,
-                        direction,
-                        batch.alphas[rows],  # type: ignore[index]
-                    ),
-                )
-                variance += self.estimate_variance
-            else:
-                correction = hapg_correction(
-                    self.policy, batch, weights, self.theta_prev, direction
-                )
-                variance = 0.0
+            correction = hapg_correction(self.policy, batch, weights, self.theta_prev, direction)
             self._check_finite("HAPG correction", correction)
             estimate = self.estimate + correction  # eq. (13): g_t = g_{t−1} + Δ_t
             correction_norm = float(np.linalg.norm(correction))
+            if c.restart_noise > 0.0:
+                self.spread.add(correction, batch.n_trajectories)
         self._check_finite("gradient estimate", estimate)
         norm = float(np.linalg.norm(estimate))
         step = c.lr * estimate / norm if norm > 0.0 else np.zeros_like(estimate)  # eq. (12)
         self._check_finite("parameter vector θ", theta + step)
         self.policy.set_params(theta + step)
         self.theta_prev, self.estimate = theta, estimate
-        self.estimate_variance = variance
         self.epoch_iteration += 1
-        relative_noise = float(np.sqrt(variance)) / norm if norm > 0.0 else float("inf")
-        if self.epoch_iteration == c.epoch_length or (
-            c.restart_noise > 0.0 and relative_noise > c.restart_noise
-        ):
+        if self.epoch_iteration == c.epoch_length:
             self.epoch_iteration = 0
+        if c.restart_noise > 0.0:
+            noise = np.sqrt(self.spread.variance()) / norm if norm > 0.0 else float("inf")
+            if noise > c.restart_noise:
+                self.epoch_iteration = 0
+            logger.record("train/estimate_relative_noise", float(noise))
         if self.baseline is not None:
             self.baseline.fit(batch, returns)
         logger.record("train/grad_norm", norm)
         logger.record("train/correction_norm", correction_norm)
         logger.record("train/epoch_start", int(epoch_start))
-        if c.restart_noise > 0.0:
-            logger.record("train/estimate_relative_noise", relative_noise)
         logger.record("train/step_length", float(np.linalg.norm(step)))
         logger.record("train/learning_rate", c.lr)
         return batch
@@ -124,34 +111,81 @@ class HAPG(Algorithm):
             "theta_prev": self.theta_prev.copy(),
             "estimate": self.estimate.copy(),
             "epoch_iteration": np.array(self.epoch_iteration),
-            "estimate_variance": np.array(self.estimate_variance),
+            **{f"spread_{k}": v for k, v in self.spread.get_state().items()},
         }
 
     def _set_algo_state(self, state: dict[str, NDArray[Any]]) -> None:
         self.theta_prev = np.array(state["theta_prev"])
         self.estimate = np.array(state["estimate"])
         self.epoch_iteration = int(state["epoch_iteration"])
-        self.estimate_variance = float(state["estimate_variance"])
+        self.spread = _CorrectionSpread(len(self.estimate))
+        self.spread.set_state(
+            {k[len("spread_") :]: v for k, v in state.items() if k.startswith("spread_")}
+        )
 
 
-def _rows(batch: Batch, weights: NDArray[np.float64], rows: slice) -> tuple[Any, Any, Any]:
-    """obs, actions and weights of the steps of trajectories ``rows``."""
-    starts = np.append(batch.starts, batch.n_steps)
-    steps = slice(int(starts[rows.start]), int(starts[rows.stop]))
-    return batch.obs[steps], batch.actions[steps], weights[steps]
+class _CorrectionSpread:
+    """Running sums of one epoch's corrections, for the variance of g_t (see :class:`HAPG`)."""
+
+    def __init__(self, d: int, start_variance: float = 0.0) -> None:
+        self.start_variance = start_variance  # V_{t₀}, of the epoch's large-batch gradient
+        self.weighted_sum = np.zeros(d)  # Σ_s n_s Δ̄_s
+        self.weighted_squares = 0.0  # Σ_s n_s ‖Δ̄_s‖²
+        self.trajectories = 0.0  # Σ_s n_s
+        self.inverse_counts = 0.0  # Σ_s 1/n_s
+        self.batches = 0  # S
+
+    def add(self, mean: NDArray[np.float64], n: int) -> None:
+        self.weighted_sum += n * mean
+        self.weighted_squares += n * float(mean @ mean)
+        self.trajectories += n
+        self.inverse_counts += 1.0 / n
+        self.batches += 1
+
+    def variance(self) -> float:
+        """V_t = V_{t₀} + σ̂² Σ_s 1/n_s; with fewer than two corrections σ̂² is unknown and
+        counts as 0 (no evidence for a restart yet)."""
+        if self.batches < 2:
+            return self.start_variance
+        between = self.weighted_squares - float(self.weighted_sum @ self.weighted_sum) / (
+            self.trajectories
+        )
+        sigma2 = max(between, 0.0) / (self.batches - 1)
+        return self.start_variance + sigma2 * self.inverse_counts
+
+    def get_state(self) -> dict[str, NDArray[Any]]:
+        return {
+            "weighted_sum": self.weighted_sum.copy(),
+            "scalars": np.array(
+                [
+                    self.start_variance,
+                    self.weighted_squares,
+                    self.trajectories,
+                    self.inverse_counts,
+                    self.batches,
+                ]
+            ),
+        }
+
+    def set_state(self, state: dict[str, NDArray[Any]]) -> None:
+        self.weighted_sum = np.array(state["weighted_sum"])
+        scalars = [float(x) for x in state["scalars"]]
+        self.start_variance, self.weighted_squares, self.trajectories = scalars[:3]
+        self.inverse_counts, self.batches = scalars[3], int(scalars[4])
 
 
-def _mean_and_variance(
-    batch: Batch, total_of: Callable[[slice], NDArray[np.float64]]
+def _mean_and_half_variance(
+    policy: Policy, batch: Batch, weights: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], float]:
-    """The mean over trajectories of a per-trajectory term, from the sums ``total_of(rows)``
-    over the two halves of the batch, and the estimated variance of that mean, tr Cov / n
-    (one trajectory: variance unknown, taken as infinite so that the epoch restarts)."""
+    """The policy gradient of the batch, from the sums over its two halves of trajectories, and
+    the estimated variance of that mean, tr Cov / n (0 for one trajectory: no estimate)."""
     n = batch.n_trajectories
     half = n // 2
     if half == 0:
-        return total_of(slice(0, n)) / n, float("inf")
-    sum_a, sum_b = total_of(slice(0, half)), total_of(slice(half, n))
+        return policy_gradient(policy, batch, weights), 0.0
+    split = int(batch.starts[half])
+    sum_a = policy.grad(batch.obs[:split], batch.actions[:split], weights[:split])
+    sum_b = policy.grad(batch.obs[split:], batch.actions[split:], weights[split:])
     n_a, n_b = half, n - half
     sigma2 = float(np.sum((sum_a / n_a - sum_b / n_b) ** 2)) / (1.0 / n_a + 1.0 / n_b)
     return (sum_a + sum_b) / n, sigma2 / n
