@@ -55,6 +55,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import re
 import sys
 import zlib
@@ -243,6 +244,21 @@ def _read_run(folder: Path) -> Run:
     return Run(folder, env, algo, seed, probes, returns, cosine)
 
 
+def _run_folders(root: Path) -> list[Path]:
+    """Folders at any depth below ``root`` with config.json and progress.csv. Links to folders
+    are followed (a study may link runs it shares with another), each real folder once."""
+    found, seen = [], set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subfolders.clear()  # a link back up, or a second link to one folder
+            continue
+        seen.add(real)
+        if "config.json" in files and "progress.csv" in files:
+            found.append(Path(folder))
+    return found
+
+
 def find_runs(study_dir: str | Path) -> list[Run]:
     """Every run folder at any depth in ``study_dir`` (one with config.json and progress.csv).
 
@@ -252,9 +268,7 @@ def find_runs(study_dir: str | Path) -> list[Run]:
     root = Path(study_dir)
     if not root.is_dir():
         raise ValueError(f"{root}: not a folder")
-    folders = sorted(
-        p.parent for p in root.rglob("config.json") if (p.parent / "progress.csv").is_file()
-    )
+    folders = sorted(_run_folders(root))
     if not folders:
         raise ValueError(f"{root}: no run folders (with config.json and progress.csv) in it")
     runs = [_read_run(folder) for folder in folders]

@@ -527,3 +527,19 @@ def test_report_errors_name_the_folder(tmp_path, study):
         (twin / name).write_text((run / name).read_text())
     with pytest.raises(ValueError, match="seed 0"):
         find_runs(study)
+
+
+def test_linked_run_folders_are_found_once(tmp_path):
+    """A study may link runs it shares with another study; links are followed, loops are not."""
+    from hapg.report import _run_folders
+
+    real = tmp_path / "other" / "run"
+    real.mkdir(parents=True)
+    (real / "config.json").write_text("{}")
+    (real / "progress.csv").write_text("")
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "linked").symlink_to(real)
+    (study / "again").symlink_to(real)
+    (study / "loop").symlink_to(study)
+    assert len(_run_folders(study)) == 1
