@@ -10,7 +10,8 @@ runs two things, both with ``hapg.compare`` (one process per run, both cores bus
    ``--diag-probes``-probe gradient at the same θ_t (hapg's ``diagnostics/*`` columns). The
    table gives, over all seeds and iterations, the median cosine at the epoch's start (a
    plain |M0|-probe gradient), at its middle and at its last iteration, and the median
-   relative error ‖g_t − g_fresh‖ / ‖g_fresh‖ at the last iteration. The fresh gradient has
+   relative error ‖g_t − g_fresh‖ / ‖g_fresh‖ at the last iteration, each with the number of
+   iterations it is the median of (few where epochs are long). The fresh gradient has
    noise of its own: ``fresh half-cos`` is the median cosine between its two halves, so a
    cosine near that value is as good as the check can tell.
 2. **Learning**: the full budget of the preset, without diagnostics, and the median over
@@ -69,7 +70,8 @@ def epoch_positions(path: Path, p: int) -> dict[str, list[float]]:
 
 
 def med(values: list[float]) -> str:
-    return f"{statistics.median(values):.2f}" if values else "–"
+    """The median, with the number of values it is taken over."""
+    return f"{statistics.median(values):.2f} ({len(values)})" if values else "–"
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -108,8 +108,12 @@ def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path}: cannot read the run's settings ({e})") from None
     ignore = {"total_steps"}  # a longer budget continues the same run
+    # A setting added to hapg after the run was made has its default value there.
+    defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
     mismatched = sorted(
-        k for k, v in config.to_dict().items() if k not in ignore and existing.get(k) != v
+        k
+        for k, v in config.to_dict().items()
+        if k not in ignore and existing.get(k, defaults.get(k)) != v
     )
     if mismatched:
         raise ValueError(

@@ -127,3 +127,13 @@ def test_hapg_with_restarts_is_filed_and_reported_as_its_own_method(tmp_path):
         "CartPole-hapg-restart0.5-seed0",
         "CartPole-hapg-seed0",
     ]
+
+
+def test_a_run_made_before_a_setting_existed_has_its_default(tmp_path):
+    study = tiny_study(tmp_path)
+    run_job(study.jobs[0])
+    path = study.jobs[0].run_dir / "config.json"
+    record = json.loads(path.read_text())
+    del record["config"]["restart_noise"]  # as written by a hapg without that setting
+    path.write_text(json.dumps(record))
+    tiny_study(tmp_path)  # still the same run
