@@ -232,7 +232,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from hapg.compare import JobResult, plan_study, run_study
+    from hapg.compare import JobResult, plan_study, run_study, terminate_as_interrupt
 
     settings = _parse_settings(args.set)
     if args.diagnostics is not None:
@@ -264,6 +264,7 @@ def _compare(args: argparse.Namespace) -> int:
             detail = f"{result.num_timesteps} probes in {result.seconds:.0f} s{last}"
         print(f"[{finished}/{total}] {result.label}: {detail}", flush=True)
 
+    terminate_as_interrupt()  # a kill stops the jobs too, each with its checkpoint
     try:
         results = run_study(
             study, backend=args.backend, jobs=args.jobs, address=args.address, on_result=report

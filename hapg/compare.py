@@ -17,8 +17,11 @@ parallelism is across jobs: a local pool of processes, or Ray tasks.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
+import os
+import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -31,6 +34,19 @@ from hapg.config import RunConfig
 from hapg.presets import make_config, task_name
 
 BACKENDS = ("local", "ray")
+
+
+class Terminated(KeyboardInterrupt):
+    """A SIGTERM, raised where Ctrl-C would be (see :func:`terminate_as_interrupt`)."""
+
+
+def terminate_as_interrupt() -> None:
+    """From now on, a SIGTERM to this process stops a study as Ctrl-C does (main thread only)."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 @dataclass(frozen=True)
@@ -220,10 +236,17 @@ def _run_local(
                 for future in done:
                     results.append(future.result())
                     report(results[-1])
-        except KeyboardInterrupt:
-            # The jobs got the same Ctrl-C and save their checkpoints; queued ones never start.
+        except KeyboardInterrupt as interrupt:
+            # A Ctrl-C in a terminal reaches the jobs too, and each saves a checkpoint of its
+            # last complete iteration; queued jobs never start. A SIGTERM to this process
+            # alone (Terminated) is passed on to them as that same Ctrl-C, so that none is
+            # left running with nobody to collect it.
             for future in pending:
                 future.cancel()
+            if isinstance(interrupt, Terminated):
+                for process in list(getattr(pool, "_processes", {}).values()):
+                    with contextlib.suppress(OSError):
+                        os.kill(process.pid, signal.SIGINT)
             raise
     return results
 

@@ -178,3 +178,27 @@ def test_compare_and_plot_errors_are_one_line(tmp_path):
         "--seeds",
     )
     assert_one_line_error(hapg_cli("plot", tmp_path), str(tmp_path))
+
+
+def test_a_killed_compare_stops_its_jobs_and_keeps_their_checkpoints(tmp_path):
+    """SIGTERM to `hapg compare` alone: the running jobs save checkpoints and stop (none is
+    left running), and running the command again resumes them."""
+    study = tmp_path / "study"
+    args = [HAPG, "compare", "--envs", "CartPole", "--algos", "hapg", "--seeds", "2",
+            "--total-steps", "100000000", "--out", str(study), "--jobs", "2"]  # fmt: skip
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = [study / "CartPole-hapg-seed0", study / "CartPole-hapg-seed1"]
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not all((r / "checkpoint.npz").exists() for r in runs):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    sizes = [(r / "progress.csv").stat().st_size for r in runs]
+    time.sleep(2)
+    assert [(r / "progress.csv").stat().st_size for r in runs] == sizes  # nothing still running
+    for run in runs:
+        _, meta = load_checkpoint(run)
+        with (run / "progress.csv").open() as f:
+            assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
