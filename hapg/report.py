@@ -27,8 +27,9 @@ How the numbers are made (the statistics are in :mod:`hapg.stats`):
   within the budget (:func:`hapg.stats.final_return`).
 - **AUC** of a run: the mean of its aligned curve over the grid (trapezoid rule divided by the
   span, :func:`hapg.stats.area_under_curve`), in return units.
-- **Probes to threshold**: the first logged probe count at which a run's return reaches the
-  task's threshold, within the budget. The threshold is ``thresholds[task]`` when given, else
+- **Probes to threshold**: the first logged probe count at which a run's return, averaged
+  over the trailing :data:`THRESHOLD_WINDOW` (2 %) of the budget, reaches the task's
+  threshold, within the budget. The threshold is ``thresholds[task]`` when given, else
   the initial return plus :data:`THRESHOLD_FRACTION` (80 %) of the way from it to the best
   final mean over the algorithms, where the initial return is the mean over the task's runs of
   the first logged return (the first batch is sampled with the initial policy, which for a
@@ -89,6 +90,9 @@ GRID_POINTS = 200
 FINAL_FRACTION = 0.1
 """The last fraction of a run's probes whose logged returns make its final return."""
 THRESHOLD_FRACTION = 0.8
+#: Probes to threshold is read off the mean return over a trailing window of this fraction of
+#: the budget (see :func:`hapg.stats.probes_to_threshold`).
+THRESHOLD_WINDOW = 0.02
 """The default threshold's fraction of the way from the initial return to the best final mean."""
 COLOURS = {"hapg": "tab:red", "reinforce": "tab:blue"}  # as benchmarks/learning_curves.py
 ALGO_ORDER = ("hapg", "reinforce")
@@ -349,7 +353,11 @@ def _summarise_task(
             curves, np.mean, confidence, n_boot, metric_rng(seed, task, algo, "band")
         )
         to_threshold = tuple(
-            None if threshold is None else stats.probes_to_threshold(*_truncated(r, end), threshold)
+            None
+            if threshold is None
+            else stats.probes_to_threshold(
+                *_truncated(r, end), threshold, window=THRESHOLD_WINDOW * end
+            )
             for r in rs
         )
         results[algo] = AlgoResult(
@@ -458,9 +466,11 @@ def _results_md(
         "- Each task's runs are cut at its budget, the smallest final probe count over its runs.",
         f"- Final return: mean of the returns logged in the last {FINAL_FRACTION:.0%} of a "
         "run's probes (within the budget); mean over seeds.",
-        "- Probes to threshold: first logged probe count with return ≥ the threshold; the "
-        "median over seeds counts a seed that never reached it as +∞ (so it is a number only "
-        "when more than half reached it), then how many seeds reached it.",
+        "- Probes to threshold: first logged probe count at which the mean return over the "
+        f"trailing {THRESHOLD_WINDOW:.0%} of the budget is ≥ the threshold (so that one lucky "
+        "small batch does not count); the median over seeds counts a seed that never reached "
+        "it as +∞ (so it is a number only when more than half reached it), then how many "
+        "seeds reached it.",
         f"- AUC: the curve's mean over the probe grid ({GRID_POINTS} points from the latest "
         "first probe count to the budget), in return units.",
         "- IQM: interquartile mean over seeds (with 3 seeds or fewer, the plain mean).",

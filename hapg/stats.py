@@ -323,14 +323,22 @@ def probability_of_improvement_ci(
 
 
 def probes_to_threshold(
-    probes: npt.ArrayLike, values: npt.ArrayLike, threshold: float
+    probes: npt.ArrayLike, values: npt.ArrayLike, threshold: float, window: float = 0.0
 ) -> float | None:
     """The first logged probe count at which the curve reaches ``threshold`` (value ≥ it).
 
-    None when no logged value reaches it. The answer is a logged probe count, not an
+    With ``window`` > 0, the curve is first replaced at each logged point by the mean of the
+    values logged within the trailing ``window`` probes (that point included), so that one
+    lucky batch does not count as reaching the threshold: methods whose batches are small (a
+    HAPG inner batch may be one trajectory) log far noisier returns than those with large
+    ones. None when no point reaches it. The answer is a logged probe count, not an
     interpolated one, for the reason given in :func:`align`.
     """
     p, v = _curve(probes, values)
+    if window > 0.0:
+        first = np.searchsorted(p, p - window, side="left")
+        sums = np.concatenate([[0.0], np.cumsum(v)])
+        v = (sums[1:] - sums[first]) / (np.arange(1, len(p) + 1) - first)
     reached = np.flatnonzero(v >= threshold)
     return float(p[reached[0]]) if reached.size else None
 

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hapg import stats
+from hapg import report, stats
 from hapg.report import find_runs, metric_rng, write_report
 
 EPS = float(np.finfo(np.float64).eps)
@@ -277,6 +277,19 @@ def test_probes_to_threshold():
     assert stats.probes_to_threshold(probes, values, 5.5) is None
 
 
+def test_probes_to_threshold_over_a_trailing_window():
+    """One spike does not reach a threshold that the windowed mean does not reach."""
+    probes = [10.0, 20.0, 30.0, 40.0, 50.0]
+    values = [0.0, 9.0, 0.0, 4.0, 6.0]
+    assert stats.probes_to_threshold(probes, values, 5.0) == 20.0  # the spike, unsmoothed
+    # Window 15: means over (10], (10, 20], (20, 30], (30, 40], (40, 50] and one point back:
+    # 0, 4.5, 4.5, 2, 5 -> the first mean >= 5 is at 50.
+    assert stats.probes_to_threshold(probes, values, 5.0, window=15.0) == 50.0
+    # Window 100 covers everything so far: running means 0, 4.5, 3, 3.25, 3.8.
+    assert stats.probes_to_threshold(probes, values, 3.5, window=100.0) == 20.0
+    assert stats.probes_to_threshold(probes, values, 4.6, window=100.0) is None
+
+
 @given(
     st.lists(st.integers(0, 8_000_000), min_size=2, max_size=50, unique=True),
     st.floats(-100, 100),
@@ -458,8 +471,10 @@ def test_report_end_to_end(study, tmp_path):
             ci = stats.stratified_bootstrap_ci([final], rng=metric_rng(3, task, algo, "iqm"))
             for printed, exact in zip(parse_ci(iqm_cell), (stats.iqm(final), *ci), strict=True):
                 assert close(printed, exact)
+            window = report.THRESHOLD_WINDOW * budget
             reached = [
-                stats.probes_to_threshold(p[p <= budget], v[p <= budget], threshold) for p, v in cs
+                stats.probes_to_threshold(p[p <= budget], v[p <= budget], threshold, window)
+                for p, v in cs
             ]
             median = np.median([math.inf if r is None else r for r in reached])
             n_reached = sum(r is not None for r in reached)
