@@ -183,7 +183,9 @@ def run_study(
     ``backend="local"`` runs ``jobs`` processes at once (default: the number of cores);
     ``"ray"`` submits each job as a Ray task (one CPU each) to the cluster at ``address``, or
     to a Ray instance started on this machine when there is none. With Ray, ``study.out``
-    must be on a file system that every node sees.
+    must be on a file system that every node sees, and the driver should not run from a
+    source checkout of hapg: Ray's workers put the driver's working folder first on their
+    import path, and would import that checkout instead of the installed package.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")

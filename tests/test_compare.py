@@ -92,8 +92,11 @@ def test_unknown_backend_and_bad_job_counts_are_errors(tmp_path):
         run_study(study, jobs=0)
 
 
-def test_ray_backend_gives_the_local_backend_numbers(tmp_path):
+def test_ray_backend_gives_the_local_backend_numbers(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray", reason="the Ray backend needs the 'ray' extra")
+    # Ray's workers put the driver's working folder first on sys.path; from the checkout's
+    # root they would import its source tree, which holds no built extension.
+    monkeypatch.chdir(tmp_path)
     local = tiny_study(tmp_path / "local")
     run_study(local, jobs=2)
     remote = tiny_study(tmp_path / "ray")
