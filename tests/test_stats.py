@@ -60,18 +60,21 @@ def test_iqm_is_the_mean_of_the_sorted_middle(values):
     assert abs(stats.iqm(values) - expected) <= tol
 
 
-def test_iqm_matches_scipy_trim_mean_along_an_axis():
-    scipy_stats = pytest.importorskip("scipy.stats")
+def test_iqm_along_an_axis_is_the_iqm_of_each_slice():
+    """scipy.stats.trim_mean(x, 0.25, axis) semantics: int(n/4) values cut from each end of
+    every slice, checked against a sort-and-slice mean of each slice."""
     rng = np.random.default_rng(3)
     for n in range(1, 13):
         x = rng.standard_cauchy((n, 6))  # heavy tails: trimming matters
         for axis in (0, 1):
             ours = stats.iqm(x, axis=axis)
-            theirs = scipy_stats.trim_mean(x, 0.25, axis=axis)
-            # Both average the same middle values in possibly different orders: each is
-            # within m·u·max|x| of the exact mean (m ≤ 12 values), so they differ by at most
-            # 2·m·u·max|x| ≤ m·EPS·max|x|.
-            tol = x.shape[axis] * EPS * np.abs(x).max(axis=axis)
+            m = x.shape[axis]
+            theirs = np.apply_along_axis(
+                lambda v, m=m: statistics.fmean(sorted(v)[m // 4 : m - m // 4]), axis, x
+            )
+            # fmean is correctly rounded; numpy's mean of m middle values is within
+            # m·u·max|x| of the exact one (u = EPS/2), so m·EPS·max|x| bounds the gap.
+            tol = m * EPS * np.abs(x).max(axis=axis)
             assert np.all(np.abs(ours - theirs) <= tol)
 
 
