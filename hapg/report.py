@@ -1,6 +1,6 @@
 """The report of a multi-seed study: figures in the manner of the paper's Figure 1, and tables.
 
-    python -m hapg.report STUDY_DIR [--out OUT_DIR] [--seed 0] [--n-boot 2000]
+    hapg plot STUDY_DIR [--out OUT_DIR] [--seed 0] [--n-boot 2000]
 
 A study folder holds run folders at any depth, each found by its ``config.json`` and
 ``progress.csv`` (what ``hapg train`` writes). Runs are grouped by task (the Table 1 name of
@@ -52,13 +52,11 @@ How the numbers are made (the statistics are in :mod:`hapg.stats`):
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import os
 import re
-import sys
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -642,34 +640,3 @@ def write_report(
     tmp.replace(path)
     written.append(path)
     return written
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hapg.report STUDY_DIR``: write the report and print the files written."""
-    parser = argparse.ArgumentParser(
-        prog="python -m hapg.report", description=__doc__.splitlines()[0]
-    )
-    parser.add_argument("study_dir", type=Path)
-    parser.add_argument("--out", type=Path, help="output folder (default: STUDY_DIR/report)")
-    parser.add_argument("--confidence", type=float, default=0.9)
-    parser.add_argument("--n-boot", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    try:
-        paths = write_report(
-            args.study_dir,
-            args.out,
-            confidence=args.confidence,
-            n_boot=args.n_boot,
-            seed=args.seed,
-        )
-    except ValueError as error:
-        print(f"hapg.report: error: {error}", file=sys.stderr)
-        return 1
-    for path in paths:
-        print(path)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
