@@ -81,6 +81,20 @@ fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArrayDyn<'_, T>) -
     }
 }
 
+/// The trajectory lengths argument: a 1-d int64 array, copied out.
+fn lengths_arg(lengths: &Bound<'_, PyAny>) -> PyResult<Vec<i64>> {
+    let (array, shape) = array_arg::<i64>("lengths", "int64", lengths)?;
+    if shape.len() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "lengths: expected shape (n_traj,), got {}",
+            crate::error::shape_str(&shape)
+        )));
+    }
+    let ro = readonly("lengths", &array)?;
+    let values = c_order(&ro).into_owned();
+    Ok(values)
+}
+
 macro_rules! with_f64 {
     ($arg:literal, $obj:expr, |$a:ident| $body:expr) => {{
         let (array, shape) = array_arg::<f64>($arg, "float64", $obj)?;
@@ -267,15 +281,7 @@ macro_rules! policy_methods {
                 lengths: &Bound<'py, PyAny>,
                 v: &Bound<'py, PyAny>,
             ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
-                let (lengths, lengths_shape) = array_arg::<i64>("lengths", "int64", lengths)?;
-                if lengths_shape.len() != 1 {
-                    return Err(PyValueError::new_err(format!(
-                        "lengths: expected shape (n_traj,), got {}",
-                        crate::error::shape_str(&lengths_shape)
-                    )));
-                }
-                let lengths = readonly("lengths", &lengths)?;
-                let lengths = c_order(&lengths);
+                let lengths = lengths_arg(lengths)?;
                 with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("v", v, |vv| {
                     let acts = self.read_actions(actions, &o.shape)?;
                     self.check_vector_shape("v", &vv.shape)?;
@@ -302,15 +308,7 @@ macro_rules! policy_methods {
                 v: &Bound<'py, PyAny>,
                 alphas: &Bound<'py, PyAny>,
             ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-                let (lengths, lengths_shape) = array_arg::<i64>("lengths", "int64", lengths)?;
-                if lengths_shape.len() != 1 {
-                    return Err(PyValueError::new_err(format!(
-                        "lengths: expected shape (n_traj,), got {}",
-                        crate::error::shape_str(&lengths_shape)
-                    )));
-                }
-                let lengths = readonly("lengths", &lengths)?;
-                let lengths = c_order(&lengths);
+                let lengths = lengths_arg(lengths)?;
                 with_f64!("obs", obs, |o| with_f64!("weights", weights, |w| with_f64!("theta_prev", theta_prev, |tp| with_f64!("v", v, |vv| with_f64!("alphas", alphas, |al| {
                     let acts = self.read_actions(actions, &o.shape)?;
                     self.check_vector_shape("theta_prev", &tp.shape)?;
