@@ -6,10 +6,11 @@
 
 The full study is Table 1 as printed (``preset="paper"``): six tasks, both algorithms, 10
 seeds, each run with the paper's budget; for a seed, both algorithms start from the same
-random policy, as in the paper. On 2 cores it takes about 9 hours (Humanoid and
-HumanoidStandup take most of it). ``--quick`` runs 3 seeds, the full budget on the cart-pole,
-Swimmer and Reacher, and shorter runs on Walker2d, Humanoid and HumanoidStandup: about half an
-hour on 2 cores.
+random policy, as in the paper. It has not been run in full: scaled from the quick study's
+run times it takes about a day on 2 cores, most of it Humanoid and HumanoidStandup, whose
+linear-baseline fits dominate. ``--quick`` runs 3 seeds, the full budget on the cart-pole,
+Swimmer and Reacher, and shorter runs on Walker2d, Humanoid and HumanoidStandup: about 53
+minutes on 2 cores, as measured for docs/results.md.
 
 Re-running the same command skips finished runs and resumes interrupted ones. The figures and
 tables go to OUT/report (``hapg plot OUT`` makes them again). ``--backend ray`` runs each job
@@ -32,7 +33,7 @@ QUICK_BUDGETS = {"Walker2d-v5": 1_000_000, "Humanoid-v5": 300_000, "HumanoidStan
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/figure1")
-    parser.add_argument("--quick", action="store_true", help="3 seeds, shorter runs (~30 min)")
+    parser.add_argument("--quick", action="store_true", help="3 seeds, shorter runs (~1 hour)")
     parser.add_argument("--seeds", type=int, help="seeds 0..N-1 (10; --quick: 3)")
     parser.add_argument("--tasks", nargs="+", default=TASKS, help="a subset of the six tasks")
     parser.add_argument("--total-steps", type=int, help="one budget for every run")
