@@ -223,10 +223,16 @@ def _run_local(
     jobs: list[Job], n_processes: int, report: Callable[[JobResult], None]
 ) -> list[JobResult]:
     if n_processes == 1:
+        import hapg
+
+        threads = hapg.num_threads()  # run_job sets 1; this process is the caller's
         results = []
-        for job in jobs:
-            results.append(run_job(job))
-            report(results[-1])
+        try:
+            for job in jobs:
+                results.append(run_job(job))
+                report(results[-1])
+        finally:
+            hapg.set_num_threads(threads)
         return results
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     results = []
