@@ -39,7 +39,11 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, help="run seed (default 0)")
     train.add_argument("--total-steps", type=int, help="budget in system probes")
     train.add_argument("--workers", type=int, help="sampler worker processes (default 2)")
-    train.add_argument("--out", type=Path, help="run folder (default runs/ENV-ALGO-seedSEED)")
+    train.add_argument(
+        "--out",
+        type=Path,
+        help="run folder (default runs/ENV-METHOD-seedSEED, as compare names it)",
+    )
     train.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
     train.add_argument(
         "--set",
@@ -147,6 +151,7 @@ def _parse_settings(pairs: list[str]) -> dict[str, Any]:
 def _train(args: argparse.Namespace) -> int:
     import hapg
     from hapg.checkpoint import CHECKPOINT_NAME
+    from hapg.config import method_name
     from hapg.presets import task_name
 
     if args.resume is not None:
@@ -182,7 +187,8 @@ def _train(args: argparse.Namespace) -> int:
         if args.diagnostics is not None:
             settings["diagnostics_every"] = args.diagnostics
         label = (task_name(env) or env).replace("/", "_")
-        run_dir = args.out or Path("runs") / f"{label}-{algo_name}-seed{seed}"
+        method = method_name(algo_name, float(settings.get("restart_noise", 0.0)))
+        run_dir = args.out or Path("runs") / f"{label}-{method}-seed{seed}"
         if (run_dir / CHECKPOINT_NAME).exists():
             raise ValueError(
                 f"{run_dir} already holds a run; continue it with --resume {run_dir}, "

@@ -62,6 +62,12 @@ def test_default_run_folder_and_refusal_to_overwrite(tmp_path):
     assert (tmp_path / "runs" / "CartPole-hapg-seed0" / "checkpoint.npz").exists()
     again = hapg_cli("train", "--total-steps", "1000", *QUICK, cwd=tmp_path)
     assert_one_line_error(again, "already holds a run", "--resume")
+    # HAPG with the restart option is another method, in another folder (as compare files it).
+    restarts = hapg_cli(
+        "train", "--total-steps", "1000", *QUICK, "--set", "restart_noise=0.5", cwd=tmp_path
+    )
+    assert restarts.returncode == 0, restarts.stderr
+    assert (tmp_path / "runs" / "CartPole-hapg-restart0.5-seed0" / "checkpoint.npz").exists()
 
 
 def test_resume_continues_bit_for_bit(tmp_path):
