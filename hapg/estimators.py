@@ -26,6 +26,19 @@ def policy_gradient(
     return policy.grad(batch.obs, batch.actions, weights) / batch.n_trajectories
 
 
+def half_gradient_sums(
+    policy: Policy, batch: Batch, weights: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int, int]:
+    """Σ_h Ψ_h ∇ℓ_h over the batch's first n // 2 trajectories and over the rest, with the
+    two counts: two independent estimates from one batch, for variance checks. Their sum is
+    the batch's; with one trajectory the first half is empty (zeros)."""
+    n_a = batch.n_trajectories // 2
+    split = int(batch.starts[n_a])
+    sum_a = policy.grad(batch.obs[:split], batch.actions[:split], weights[:split])
+    sum_b = policy.grad(batch.obs[split:], batch.actions[split:], weights[split:])
+    return sum_a, sum_b, n_a, batch.n_trajectories - n_a
+
+
 def hapg_correction(
     policy: Policy,
     batch: Batch,

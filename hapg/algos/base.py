@@ -27,7 +27,7 @@ from hapg.baselines import LinearFeatureBaseline
 from hapg.batch import Batch
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from hapg.config import RunConfig
-from hapg.estimators import Policy
+from hapg.estimators import Policy, half_gradient_sums
 from hapg.logger import Logger
 from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
 from hapg.presets import make_config
@@ -274,12 +274,9 @@ class Algorithm:
             batch = sampler.sample(c.diagnostics_probes, theta_at, stream=DIAGNOSTICS_STREAM)
             returns = discounted_returns(batch, c.gamma, c.psi)  # type: ignore[arg-type]
             weights = returns if self.baseline is None else returns - self.baseline.predict(batch)
-            half = batch.n_trajectories // 2
-            split = int(batch.starts[half]) if half > 0 else batch.n_steps
             try:
                 self.policy.set_params(theta_at)
-                g_a = self.policy.grad(batch.obs[:split], batch.actions[:split], weights[:split])
-                g_b = self.policy.grad(batch.obs[split:], batch.actions[split:], weights[split:])
+                g_a, g_b, n_a, _ = half_gradient_sums(self.policy, batch, weights)
             finally:
                 self.policy.set_params(theta_now)
             fresh = (g_a + g_b) / batch.n_trajectories
@@ -290,7 +287,7 @@ class Algorithm:
                     np.linalg.norm(estimate - fresh) / fresh_norm
                 )
             values["diagnostics/fresh_grad_norm"] = fresh_norm
-            if half > 0:
+            if n_a > 0:
                 values["diagnostics/fresh_half_cosine"] = _cosine(g_a, g_b)
         for key, value in values.items():
             logger.record(key, value)

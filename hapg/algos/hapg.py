@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from hapg.algos.base import Algorithm
 from hapg.batch import Batch
-from hapg.estimators import Policy, hapg_correction, policy_gradient
+from hapg.estimators import Policy, half_gradient_sums, hapg_correction, policy_gradient
 from hapg.logger import Logger
 from hapg.sampling import Sampler
 
@@ -179,13 +179,9 @@ def _mean_and_half_variance(
 ) -> tuple[NDArray[np.float64], float]:
     """The policy gradient of the batch, from the sums over its two halves of trajectories, and
     the estimated variance of that mean, tr Cov / n (0 for one trajectory: no estimate)."""
-    n = batch.n_trajectories
-    half = n // 2
-    if half == 0:
-        return policy_gradient(policy, batch, weights), 0.0
-    split = int(batch.starts[half])
-    sum_a = policy.grad(batch.obs[:split], batch.actions[:split], weights[:split])
-    sum_b = policy.grad(batch.obs[split:], batch.actions[split:], weights[split:])
-    n_a, n_b = half, n - half
+    sum_a, sum_b, n_a, n_b = half_gradient_sums(policy, batch, weights)
+    n = n_a + n_b
+    if n_a == 0:
+        return (sum_a + sum_b) / n, 0.0
     sigma2 = float(np.sum((sum_a / n_a - sum_b / n_b) ** 2)) / (1.0 / n_a + 1.0 / n_b)
     return (sum_a + sum_b) / n, sigma2 / n
