@@ -26,12 +26,13 @@ thread pool is sized to one thread.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 from typing import Any
 
 import gymnasium as gym
@@ -214,6 +215,9 @@ def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy)
     made.close()
 
 
+_POLL_SECONDS = 0.05  # the longest a parent polls for the last workers of one call
+
+
 class WorkerError(RuntimeError):
     """A worker process failed; the message carries its traceback."""
 
@@ -245,6 +249,10 @@ class Sampler:
         # env.reset (the mean over the workers of each call): what a run's time splits into.
         self.sample_seconds = 0.0
         self.env_seconds = 0.0
+        # The part of sample()'s wall time that a worker, on average, spent done and waiting
+        # for the slowest (max − mean of their rollout times): each finishes the trajectory in
+        # flight when its share is reached, so shares end unevenly.
+        self.tail_seconds = 0.0
         self._policy = policy
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
@@ -281,12 +289,18 @@ class Sampler:
         direction: NDArray[np.float64] | None = None,
         *,
         stream: int = 0,
+        while_waiting: Callable[[], None] | None = None,
     ) -> Batch:
         """Complete trajectories totalling at least ``n_probes`` env steps.
 
         Trajectories run at ``theta``, or, given ``direction`` v, each at its own θ + a_j v
         with a_j ~ U[0, 1]. ``stream`` keeps separate call counters, so that extra batches
         (diagnostics, say) do not shift the training's random streams.
+
+        ``while_waiting`` is called once, as soon as one worker has returned while another
+        still runs the last trajectory of its share. A core is idle then, and the caller can
+        use it for work that does not need this batch (the algorithms fit the baseline on the
+        previous batch). Without workers, or if all return at once, it is not called.
         """
         if n_probes < 1:
             raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
@@ -308,12 +322,42 @@ class Sampler:
             active = [w for w, share in enumerate(shares) if share > 0]
             for w in active:
                 self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
-            results = [self._receive(self._conns[w]) for w in active]
+            results = self._collect(active, while_waiting)
         self.calls[stream] = call + 1
         self.last_stats = [stats for _, stats in results]
         self.sample_seconds += time.perf_counter() - started
         self.env_seconds += sum(s.env_seconds for s in self.last_stats) / len(shares)
+        totals = [s.total_seconds for s in self.last_stats]
+        self.tail_seconds += max(totals) - sum(totals) / len(shares)
         return Batch.concatenate([batch for batch, _ in results])
+
+    def _collect(
+        self, active: list[int], while_waiting: Callable[[], None] | None
+    ) -> list[tuple[Batch, RolloutStats]]:
+        """The results of workers ``active``, in worker order, whatever order they come in.
+
+        Once a worker has returned, its core is free, and the parent polls for the rest
+        instead of sleeping until they write: on this project's 2-core VMs a sleeping process
+        took 0.2-0.8 ms to wake (``benchmarks/bench_sampling.py``, "parent side of sample"),
+        1-2 % of an inner HAPG batch. It polls only while a core is free, and for at most
+        ``_POLL_SECONDS`` per call.
+        """
+        results: dict[int, tuple[Batch, RolloutStats]] = {}
+        pending = {self._conns[w]: w for w in active}
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        poll_until: float | None = None
+        while pending:
+            polling = (
+                poll_until is not None and len(pending) < cores and time.perf_counter() < poll_until
+            )
+            for ready in wait(list(pending), 0.0 if polling else None):
+                conn: Connection = ready  # type: ignore[assignment]
+                results[pending.pop(conn)] = self._receive(conn)
+            if poll_until is None and len(pending) < len(active):
+                if while_waiting is not None and pending:
+                    while_waiting()
+                poll_until = time.perf_counter() + _POLL_SECONDS
+        return [results[w] for w in active]
 
     def close(self) -> None:
         """Stop the workers (idempotent)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -57,3 +58,18 @@ class NanAfterEnv(RecordingEnv):
 NAN_ENV_ID = "hapg_tests/NanAfter-v0"
 if NAN_ENV_ID not in gym.registry:
     gym.register(NAN_ENV_ID, entry_point="envs_for_tests:NanAfterEnv", max_episode_steps=5)
+
+
+class ShortOrLongEnv(RecordingEnv):
+    """Episodes of 1 or of 40 steps, chosen at reset from the env's own stream, with a 2 ms
+    sleep per step: two workers on it finish their shares 78 ms apart when their first
+    episodes differ, far more than any scheduling delay."""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = super().reset(seed=seed)
+        self.end_at = 1 if self.np_random.random() < 0.5 else 40
+        return obs, info
+
+    def step(self, action):
+        time.sleep(0.002)
+        return super().step(action)

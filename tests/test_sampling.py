@@ -10,7 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_for_tests import RecordingEnv
+from envs_for_tests import RecordingEnv, ShortOrLongEnv
 
 import hapg
 from hapg.baselines import LinearFeatureBaseline, linear_features
@@ -117,6 +117,30 @@ def test_linear_features_are_garages():
         ]
     )
     np.testing.assert_allclose(phi, expected, rtol=1e-15)
+
+
+def test_a_deferred_baseline_fit_is_the_immediate_fit():
+    rng = np.random.default_rng(2)
+    batch = Batch(
+        obs=rng.standard_normal((30, 3)),
+        actions=np.zeros((30, 1)),
+        rewards=np.zeros(30),
+        lengths=np.array([10, 20]),
+        terminated=np.array([True, False]),
+    )
+    targets = rng.standard_normal(30)
+    now, later = LinearFeatureBaseline(), LinearFeatureBaseline()
+    now.fit(batch, targets)
+    later.defer_fit(batch, targets)
+    assert later._deferred is not None  # nothing solved yet
+    np.testing.assert_array_equal(later.predict(batch), now.predict(batch))
+    assert later._deferred is None
+    # A fit whose every regularisation fails keeps the previous weights (garage's rule), and
+    # a deferred fit counts as previous.
+    later = LinearFeatureBaseline()
+    later.defer_fit(batch, targets)
+    later.fit(batch, np.full(30, np.nan))
+    np.testing.assert_array_equal(later.weights, now.weights)
 
 
 def test_linear_baseline_is_zero_until_fitted_then_fits_a_linear_target():
@@ -251,6 +275,26 @@ def test_bad_envs_are_named():
         Sampler(lambda: RecordingEnv(), policy, horizon=5, seed=0, workers=0).sample(
             0, policy.get_params()
         )
+
+
+def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
+    policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
+    theta = policy.get_params()
+    calls: list[int] = []
+    uneven = 0
+    with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
+        with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as plain:
+            for _ in range(6):
+                before = len(calls)
+                batch = s.sample(2, theta, while_waiting=lambda: calls.append(1))
+                same = plain.sample(2, theta)
+                for field in ("obs", "actions", "rewards", "lengths"):
+                    np.testing.assert_array_equal(getattr(batch, field), getattr(same, field))
+                assert len(calls) - before <= 1  # once at most
+                if sorted(batch.lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
+                    uneven += 1
+                    assert len(calls) - before == 1
+    assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
 
 
 def test_worker_failure_is_reported():

@@ -11,6 +11,7 @@ import pytest
 from envs_for_tests import NAN_ENV_ID
 
 import hapg
+from hapg.baselines import LinearFeatureBaseline
 from hapg.checkpoint import load_checkpoint
 from hapg.presets import DEFAULT_CHANGES, TABLE_1
 
@@ -125,6 +126,15 @@ def test_two_workers_resume_bit_for_bit(tmp_path):
     resumed.learn(3000)
     np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
     assert _rows(tmp_path / "a") == _rows(tmp_path / "b")
+
+
+@pytest.mark.parametrize("algo", [hapg.HAPG, hapg.REINFORCE], ids=["hapg", "reinforce"])
+def test_fitting_the_baseline_while_sampling_changes_no_bit(tmp_path, monkeypatch, algo):
+    deferred = _small(algo, tmp_path / "deferred", workers=2).learn(3000)
+    monkeypatch.setattr(LinearFeatureBaseline, "defer_fit", LinearFeatureBaseline.fit)
+    eager = _small(algo, tmp_path / "eager", workers=2).learn(3000)
+    np.testing.assert_array_equal(deferred.policy.get_params(), eager.policy.get_params())
+    assert _rows(tmp_path / "deferred") == _rows(tmp_path / "eager")
 
 
 def test_interrupt_keeps_the_last_complete_iteration(tmp_path):

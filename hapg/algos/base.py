@@ -7,6 +7,7 @@ including what a checkpoint holds and how a run resumes bit for bit, lives here.
 
 from __future__ import annotations
 
+import copy
 import json
 import platform
 import signal
@@ -111,7 +112,8 @@ class Algorithm:
         self.logger: Logger | None = None
         self.last_log: dict[str, Any] = {}  # the latest iteration's logged values, for callbacks
         # Where the last learn() call's time went: its wall time, the time inside the sampler,
-        # and the workers' mean time inside env.step and env.reset.
+        # the workers' mean time inside env.step and env.reset, and their mean time done and
+        # waiting for the slowest of a call (Sampler.tail_seconds).
         self.timings: dict[str, float] = {}
         self._csv_rows = 0
         self._init_algo_state()
@@ -150,6 +152,12 @@ class Algorithm:
         weights = returns if self.baseline is None else returns - self.baseline.predict(batch)
         return (center_and_scale(weights) if center else weights), returns
 
+    def _while_sampling(self) -> None:
+        """Work for an idle core while the sampler's last worker finishes (``while_waiting``):
+        the baseline fit on the previous batch, which the algorithms defer until then."""
+        if self.baseline is not None:
+            self.baseline.fit_deferred()
+
     def _check_finite(self, what: str, values: NDArray[np.float64]) -> None:
         if not np.all(np.isfinite(values)):
             raise TrainingError(f"iteration {self.iteration}: the {what} is not finite")
@@ -186,13 +194,16 @@ class Algorithm:
         sampler.calls = dict(self.sampler_calls)
         try:
             while self.num_timesteps < total:
-                snapshot = self._get_state()
+                # The baseline is copied, not read: reading it would run a deferred fit now,
+                # before the sampler, instead of while it waits for its last worker.
+                snapshot, baseline = self._get_state(with_baseline=False), copy.copy(self.baseline)
                 before = (sampler.sample_seconds, sampler.env_seconds)
                 try:
                     batch = self._iteration(sampler, logger)
                     diagnostics_seconds = self._record_diagnostics(sampler, logger)
                 except BaseException:
                     self._set_state(snapshot)  # nothing of an unfinished iteration survives
+                    self.baseline = baseline
                     raise
                 # The counters, the CSV row and the checkpoint of a finished iteration go
                 # together: a Ctrl-C in between would save a checkpoint that disagrees with
@@ -228,6 +239,7 @@ class Algorithm:
                 "wall_seconds": time.perf_counter() - learn_started,
                 "sample_seconds": sampler.sample_seconds,
                 "env_seconds": sampler.env_seconds,
+                "tail_seconds": sampler.tail_seconds,
             }
             sampler.close()
             if bar is not None:
@@ -331,17 +343,19 @@ class Algorithm:
 
     # -- state, save and load -----------------------------------------------------------
 
-    def _get_state(self) -> dict[str, Any]:
+    def _get_state(self, with_baseline: bool = True) -> dict[str, Any]:
         return {
             "theta": self.policy.get_params(),
-            "baseline": {} if self.baseline is None else self.baseline.get_state(),
+            "baseline": {}
+            if self.baseline is None or not with_baseline
+            else self.baseline.get_state(),
             "algo": self._get_algo_state(),
             "counters": (self.num_timesteps, self.iteration, dict(self.sampler_calls)),
         }
 
     def _set_state(self, state: dict[str, Any]) -> None:
         self.policy.set_params(state["theta"])
-        if self.baseline is not None:
+        if self.baseline is not None and state["baseline"]:
             self.baseline.set_state(state["baseline"])
         self._set_algo_state(state["algo"])
         self.num_timesteps, self.iteration, calls = state["counters"]

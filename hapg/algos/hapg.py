@@ -62,7 +62,7 @@ class HAPG(Algorithm):
         theta = self.policy.get_params()
         epoch_start = self.epoch_iteration == 0
         if epoch_start:
-            batch = sampler.sample(c.m0, theta)
+            batch = sampler.sample(c.m0, theta, while_waiting=self._while_sampling)
             weights, returns = self._weights(batch, center=c.center_adv)
             if c.restart_noise > 0.0:
                 estimate, start_variance = _mean_and_half_variance(self.policy, batch, weights)
@@ -72,7 +72,9 @@ class HAPG(Algorithm):
             correction_norm = 0.0
         else:
             direction = theta - self.theta_prev
-            batch = sampler.sample(c.m, self.theta_prev, direction)
+            batch = sampler.sample(
+                c.m, self.theta_prev, direction, while_waiting=self._while_sampling
+            )
             weights, returns = self._weights(batch, center=c.center_adv)
             correction = hapg_correction(self.policy, batch, weights, self.theta_prev, direction)
             self._check_finite("HAPG correction", correction)
@@ -95,7 +97,7 @@ class HAPG(Algorithm):
                 self.epoch_iteration = 0
             logger.record("train/estimate_relative_noise", float(noise))
         if self.baseline is not None:
-            self.baseline.fit(batch, returns)
+            self.baseline.defer_fit(batch, returns)  # run by the next sample call
         logger.record("train/grad_norm", norm)
         logger.record("train/correction_norm", correction_norm)
         logger.record("train/epoch_start", int(epoch_start))
