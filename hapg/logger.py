@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import csv
 import sys
+import time
 from pathlib import Path
 from typing import Any, TextIO
+
+
+TENSORBOARD_FLUSH_SECONDS = 5.0
 
 
 class Logger:
@@ -36,6 +40,7 @@ class Logger:
         self._csv: csv.DictWriter[str] | None = None
         self._csv_keys: list[str] | None = None
         self._tensorboard: Any = None
+        self._tensorboard_flushed = 0.0
         if folder is None:
             return
         path = folder / "progress.csv"
@@ -72,7 +77,12 @@ class Logger:
             for key, value in self.values.items():
                 if isinstance(value, (int, float)):
                     self._tensorboard.add_scalar(key, value, step)
-            self._tensorboard.flush()
+            # tensorboardX's flush fsyncs the event file: 2 ms, which every iteration would pay
+            # while the sampler's workers wait (1.4 % of a Walker2d HAPG run). Every few
+            # seconds is as fresh as TensorBoard's own reload interval.
+            if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
+                self._tensorboard.flush()
+                self._tensorboard_flushed = time.monotonic()
         self.values = {}
 
     def close(self) -> None:
