@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
-
 TENSORBOARD_FLUSH_SECONDS = 5.0
 
 
