@@ -337,10 +337,10 @@ class Sampler:
         """The results of workers ``active``, in worker order, whatever order they come in.
 
         Once a worker has returned, its core is free, and the parent polls for the rest
-        instead of sleeping until they write: on this project's 2-core VMs a sleeping process
-        took 0.2-0.8 ms to wake (``benchmarks/bench_sampling.py``, "parent side of sample"),
-        1-2 % of an inner HAPG batch. It polls only while a core is free, and for at most
-        ``_POLL_SECONDS`` per call.
+        instead of sleeping until they write: on the 2-core VMs hapg was measured on, a
+        process that had slept through a batch took 0.2-0.6 ms to wake when a pipe was
+        written, which is 1-2 % of an inner HAPG batch. It polls only while a core is free,
+        and for at most ``_POLL_SECONDS`` per call.
         """
         results: dict[int, tuple[Batch, RolloutStats]] = {}
         pending = {self._conns[w]: w for w in active}

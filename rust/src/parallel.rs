@@ -4,9 +4,9 @@
 //! are grouped into at most [`MAX_GROUPS`] groups. The cut depends on `n` alone, and group results
 //! are added in group order, so every call returns the same bits whatever the thread count.
 
-use rayon::prelude::*;
 use std::ops::Range;
-use std::sync::{Arc, RwLock};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
 
 /// Samples per chunk: a chunk's activations for the paper's nets stay within a core's L2 cache.
 pub const CHUNK: usize = 128;
@@ -59,13 +59,44 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
     (0..n.div_ceil(CHUNK)).map(move |c| c * CHUNK..((c + 1) * CHUNK).min(n))
 }
 
+/// `run(0), …, run(n_tasks − 1)` in order, computed over the pool.
+///
+/// Every pool thread is woken at once (a broadcast) and takes the next task from a shared
+/// counter; each result goes to its task's slot, so the order of the results, and every bit of
+/// what callers add up from them, does not depend on which thread ran what. In training the
+/// pool sleeps through each batch of env steps; a parallel iterator then wakes the threads one
+/// after the other, and a 2-thread HAPG correction took 2.6 ms after a pause against 1.7 ms
+/// this way (`benchmarks/bench_pause.py`; benchmarks/results_pause.txt).
+fn run_tasks<T: Send>(n_tasks: usize, run: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    match pool() {
+        Some(pool) if n_tasks > 1 => {
+            let next = AtomicUsize::new(0);
+            let slots: Vec<Mutex<Option<T>>> = (0..n_tasks).map(|_| Mutex::new(None)).collect();
+            pool.broadcast(|_| loop {
+                let task = next.fetch_add(1, Ordering::Relaxed);
+                if task >= n_tasks {
+                    break;
+                }
+                let result = run(task);
+                *slots[task].lock().unwrap_or_else(|e| e.into_inner()) = Some(result);
+            });
+            slots
+                .into_iter()
+                .map(|slot| {
+                    slot.into_inner()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .expect("every task ran")
+                })
+                .collect()
+        }
+        _ => (0..n_tasks).map(run).collect(),
+    }
+}
+
 /// Runs `f` on every chunk of `0..n` and returns the results in chunk order.
 pub fn map_chunks<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
     let ranges: Vec<Range<usize>> = chunks(n).collect();
-    match pool() {
-        Some(pool) if ranges.len() > 1 => pool.install(|| ranges.into_par_iter().map(&f).collect()),
-        _ => ranges.into_iter().map(f).collect(),
-    }
+    run_tasks(ranges.len(), |c| f(ranges[c].clone()))
 }
 
 /// Runs `step` on every chunk of `0..n`, group by group: each group of consecutive chunks
@@ -85,10 +116,8 @@ pub fn fold_chunks<S: Send>(
     if ranges.len() <= 1 {
         return vec![run_group(&ranges)];
     }
-    match pool() {
-        Some(pool) => pool.install(|| ranges.par_chunks(per_group).map(run_group).collect()),
-        None => ranges.chunks(per_group).map(run_group).collect(),
-    }
+    let groups: Vec<&[Range<usize>]> = ranges.chunks(per_group).collect();
+    run_tasks(groups.len(), |g| run_group(groups[g]))
 }
 
 /// Runs `step` on every item of `0..n` (a batch's trajectories, say), group by group: the items
@@ -108,12 +137,7 @@ pub fn fold_items<S: Send>(
         items.clone().for_each(|i| step(&mut state, i));
         state
     };
-    match pool() {
-        Some(pool) if groups.len() > 1 => {
-            pool.install(|| groups.par_iter().map(run_group).collect())
-        }
-        _ => groups.iter().map(run_group).collect(),
-    }
+    run_tasks(groups.len(), |g| run_group(&groups[g]))
 }
 
 /// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`
