@@ -40,6 +40,7 @@ class Logger:
         self._csv_keys: list[str] | None = None
         self._tensorboard: Any = None
         self._tensorboard_flushed = 0.0
+        self._tensorboard_pending: list[tuple[int, dict[str, float]]] = []
         if folder is None:
             return
         path = folder / "progress.csv"
@@ -73,16 +74,29 @@ class Logger:
             self._csv_file.flush()
             self.rows_written += 1
         if self._tensorboard is not None:
-            for key, value in self.values.items():
-                if isinstance(value, (int, float)):
-                    self._tensorboard.add_scalar(key, value, step)
-            # tensorboardX's flush fsyncs the event file: 2 ms, which every iteration would pay
-            # while the sampler's workers wait (1.4 % of a Walker2d HAPG run). Every few
-            # seconds is as fresh as TensorBoard's own reload interval.
-            if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
-                self._tensorboard.flush()
-                self._tensorboard_flushed = time.monotonic()
+            scalars = {k: v for k, v in self.values.items() if isinstance(v, (int, float))}
+            self._tensorboard_pending.append((step, scalars))
         self.values = {}
+
+    def write_pending(self) -> None:
+        """Write the TensorBoard events that :meth:`dump` queued.
+
+        A dump only queues them: tensorboardX takes about 0.1 ms per scalar, 1.3 ms per
+        iteration, and the training loop calls this while the sampler waits for its last
+        worker, when a core is idle. :meth:`close` writes what is left.
+        """
+        if self._tensorboard is None:
+            return
+        for step, scalars in self._tensorboard_pending:
+            for key, value in scalars.items():
+                self._tensorboard.add_scalar(key, value, step)
+        self._tensorboard_pending = []
+        # tensorboardX's flush fsyncs the event file: 2 ms, which every iteration would pay
+        # (1.4 % of a Walker2d HAPG run). Every few seconds is as fresh as TensorBoard's own
+        # reload interval.
+        if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
+            self._tensorboard.flush()
+            self._tensorboard_flushed = time.monotonic()
 
     def close(self) -> None:
         """Close the files."""
@@ -90,6 +104,7 @@ class Logger:
             self._csv_file.close()
             self._csv_file = None
         if self._tensorboard is not None:
+            self.write_pending()
             self._tensorboard.close()
             self._tensorboard = None
 

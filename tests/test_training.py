@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -135,6 +136,34 @@ def test_fitting_the_baseline_while_sampling_changes_no_bit(tmp_path, monkeypatc
     eager = _small(algo, tmp_path / "eager", workers=2).learn(3000)
     np.testing.assert_array_equal(deferred.policy.get_params(), eager.policy.get_params())
     assert _rows(tmp_path / "deferred") == _rows(tmp_path / "eager")
+
+
+def _tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar in the TFRecord event files under ``folder``: tag -> [(step, value)]."""
+    from tensorboardX.proto.event_pb2 import Event
+
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, i = path.read_bytes(), 0
+        while i < len(data):  # records: u64 length, u32 crc, payload, u32 crc
+            (length,) = struct.unpack("<Q", data[i : i + 8])
+            event = Event.FromString(data[i + 12 : i + 12 + length])
+            i += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
+
+
+def test_tensorboard_gets_every_iteration(tmp_path):
+    # The events are queued by each dump and written while the sampler waits, or at the end.
+    pytest.importorskip("tensorboardX")
+    _small(hapg.HAPG, tmp_path / "run", workers=2).learn(2500)
+    with (tmp_path / "run" / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    scalars = _tensorboard_scalars(tmp_path / "run" / "tensorboard")
+    for key in ("rollout/ep_rew_mean", "train/grad_norm"):
+        expected = [(int(r["time/system_probes"]), np.float32(r[key])) for r in rows]
+        assert [(step, np.float32(value)) for step, value in scalars[key]] == expected
 
 
 def test_interrupt_keeps_the_last_complete_iteration(tmp_path):

@@ -154,9 +154,12 @@ class Algorithm:
 
     def _while_sampling(self) -> None:
         """Work for an idle core while the sampler's last worker finishes (``while_waiting``):
-        the baseline fit on the previous batch, which the algorithms defer until then."""
+        the baseline fit on the previous batch, which the algorithms defer until then, and the
+        previous iteration's TensorBoard events."""
         if self.baseline is not None:
             self.baseline.fit_deferred()
+        if self.logger is not None:
+            self.logger.write_pending()
 
     def _check_finite(self, what: str, values: NDArray[np.float64]) -> None:
         if not np.all(np.isfinite(values)):
