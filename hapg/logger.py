@@ -76,14 +76,18 @@ class Logger:
         if self._tensorboard is not None:
             scalars = {k: v for k, v in self.values.items() if isinstance(v, (int, float))}
             self._tensorboard_pending.append((step, scalars))
+            if len(self._tensorboard_pending) > 1:  # nobody wrote the last one: no idle core
+                self.write_pending()
         self.values = {}
 
     def write_pending(self) -> None:
         """Write the TensorBoard events that :meth:`dump` queued.
 
-        A dump only queues them: tensorboardX takes about 0.1 ms per scalar, 1.3 ms per
-        iteration, and the training loop calls this while the sampler waits for its last
-        worker, when a core is idle. :meth:`close` writes what is left.
+        A dump queues its own events and writes any older ones: tensorboardX's add_scalar
+        takes about 0.1 ms (a cProfile of a Walker2d HAPG run put it at 1.3 ms per iteration),
+        and the training loop calls this while the sampler waits for its last worker, when a
+        core is idle. With fewer than two workers that moment never comes, and each dump
+        writes the iteration before it. :meth:`close` writes what is left.
         """
         if self._tensorboard is None:
             return
@@ -91,8 +95,8 @@ class Logger:
             for key, value in scalars.items():
                 self._tensorboard.add_scalar(key, value, step)
         self._tensorboard_pending = []
-        # tensorboardX's flush fsyncs the event file: 2 ms, which every iteration would pay
-        # (1.4 % of a Walker2d HAPG run). Every few seconds is as fresh as TensorBoard's own
+        # tensorboardX's flush fsyncs the event file (record_writer.py), which every iteration
+        # would pay while the workers wait. Every few seconds is as fresh as TensorBoard's own
         # reload interval.
         if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
             self._tensorboard.flush()

@@ -337,10 +337,10 @@ class Sampler:
         """The results of workers ``active``, in worker order, whatever order they come in.
 
         Once a worker has returned, its core is free, and the parent polls for the rest
-        instead of sleeping until they write: on the 2-core VMs hapg was measured on, a
-        process that had slept through a batch took 0.2-0.6 ms to wake when a pipe was
-        written, which is 1-2 % of an inner HAPG batch. It polls only while a core is free,
-        and for at most ``_POLL_SECONDS`` per call.
+        instead of sleeping until they write: on a VM, a process that has slept through a
+        batch can take a large part of a millisecond to wake, against the 30-60 ms of an inner
+        HAPG batch. It polls only while a core is free (by the process's CPU affinity, which
+        does not see other load or cgroup quotas), and for at most ``_POLL_SECONDS`` per call.
         """
         results: dict[int, tuple[Batch, RolloutStats]] = {}
         pending = {self._conns[w]: w for w in active}
@@ -355,7 +355,11 @@ class Sampler:
                 results[pending.pop(conn)] = self._receive(conn)
             if poll_until is None and len(pending) < len(active):
                 if while_waiting is not None and pending:
-                    while_waiting()
+                    try:
+                        while_waiting()
+                    except BaseException:
+                        self.close()  # results still in flight would reach the next call
+                        raise
                 poll_until = time.perf_counter() + _POLL_SECONDS
         return [results[w] for w in active]
 

@@ -5,6 +5,8 @@ Everything here is exact: counts, bit-for-bit equalities and closed forms.
 
 from __future__ import annotations
 
+import functools
+import time
 import warnings
 
 import gymnasium as gym
@@ -280,20 +282,36 @@ def test_bad_envs_are_named():
 def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
     policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
     theta = policy.get_params()
-    calls: list[int] = []
+    local = make_env(ShortOrLongEnv)
     uneven = 0
     with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
-        with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as plain:
-            for _ in range(6):
-                before = len(calls)
-                batch = s.sample(2, theta, while_waiting=lambda: calls.append(1))
-                same = plain.sample(2, theta)
-                for field in ("obs", "actions", "rewards", "lengths"):
-                    np.testing.assert_array_equal(getattr(batch, field), getattr(same, field))
-                assert len(calls) - before <= 1  # once at most
-                if sorted(batch.lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
-                    uneven += 1
-                    assert len(calls) - before == 1
+        for k in range(6):
+            called: list[float] = []
+            note = functools.partial(lambda out: out.append(time.perf_counter()), called)
+            batch = s.sample(2, theta, while_waiting=note)
+            returned = time.perf_counter()
+            # The batch is worker 0's share then worker 1's, whatever order they finished in.
+            parts = [
+                rollout(
+                    local,
+                    policy,
+                    50,
+                    1,
+                    theta,
+                    None,
+                    np.random.SeedSequence(0, spawn_key=(0, k, w)),
+                )[0]
+                for w in range(2)
+            ]
+            for field in ("obs", "actions", "rewards", "lengths"):
+                np.testing.assert_array_equal(
+                    getattr(batch, field), np.concatenate([getattr(p, field) for p in parts])
+                )
+            assert len(called) <= 1
+            if sorted(batch.lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
+                uneven += 1
+                assert len(called) == 1
+                assert returned - called[0] > 0.03  # it ran while the other worker stepped
     assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
 
 

@@ -138,6 +138,28 @@ def test_fitting_the_baseline_while_sampling_changes_no_bit(tmp_path, monkeypatc
     assert _rows(tmp_path / "deferred") == _rows(tmp_path / "eager")
 
 
+def test_an_interrupt_after_the_deferred_fit_keeps_the_iteration_out(tmp_path, monkeypatch):
+    # A Ctrl-C late in an iteration (here in its diagnostics), after the baseline was handed
+    # the iteration's batch, must leave the baseline of the last complete iteration.
+    straight = _small(hapg.HAPG, tmp_path / "straight", diagnostics_every=1).learn(3000)
+    record = hapg.HAPG._record_diagnostics
+
+    def interrupted(self, sampler, logger):
+        if self.iteration == 3:
+            raise KeyboardInterrupt
+        return record(self, sampler, logger)
+
+    monkeypatch.setattr(hapg.HAPG, "_record_diagnostics", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _small(hapg.HAPG, tmp_path / "split", diagnostics_every=1).learn(3000)
+    monkeypatch.setattr(hapg.HAPG, "_record_diagnostics", record)
+    resumed = hapg.load(tmp_path / "split")
+    resumed.verbose = 0
+    resumed.learn(3000)
+    np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
+    assert _rows(tmp_path / "straight") == _rows(tmp_path / "split")
+
+
 def _tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
     """Every scalar in the TFRecord event files under ``folder``: tag -> [(step, value)]."""
     from tensorboardX.proto.event_pb2 import Event

@@ -154,8 +154,12 @@ class Algorithm:
 
     def _while_sampling(self) -> None:
         """Work for an idle core while the sampler's last worker finishes (``while_waiting``):
-        the baseline fit on the previous batch, which the algorithms defer until then, and the
-        previous iteration's TensorBoard events."""
+        the baseline fit on the previous batch and the previous iteration's TensorBoard events.
+
+        Both are deferred, not skipped: with fewer than two workers, when the workers finish
+        together, or when a checkpoint or a diagnostic reads the baseline first, the fit runs
+        on that first read instead, and the events go out with the next dump.
+        """
         if self.baseline is not None:
             self.baseline.fit_deferred()
         if self.logger is not None:

@@ -97,7 +97,7 @@ class HAPG(Algorithm):
                 self.epoch_iteration = 0
             logger.record("train/estimate_relative_noise", float(noise))
         if self.baseline is not None:
-            self.baseline.defer_fit(batch, returns)  # run by the next sample call
+            self.baseline.defer_fit(batch, returns)  # see Algorithm._while_sampling
         logger.record("train/grad_norm", norm)
         logger.record("train/correction_norm", correction_norm)
         logger.record("train/epoch_start", int(epoch_start))

@@ -48,7 +48,7 @@ class REINFORCE(Algorithm):
         self.policy.set_params(theta + step)
         self._last_gradient = (theta, gradient)  # for diagnostics, right after this iteration
         if self.baseline is not None:
-            self.baseline.defer_fit(batch, returns)  # run by the next sample call
+            self.baseline.defer_fit(batch, returns)  # see Algorithm._while_sampling
         logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
         logger.record("train/step_length", float(np.linalg.norm(step)))
         logger.record("train/learning_rate", self.config.lr)

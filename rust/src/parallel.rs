@@ -4,6 +4,7 @@
 //! are grouped into at most [`MAX_GROUPS`] groups. The cut depends on `n` alone, and group results
 //! are added in group order, so every call returns the same bits whatever the thread count.
 
+use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -67,7 +68,15 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
 /// pool sleeps through each batch of env steps; a parallel iterator then wakes the threads one
 /// after the other, and a 2-thread HAPG correction took 2.6 ms after a pause against 1.7 ms
 /// this way (`benchmarks/bench_pause.py`; benchmarks/results_pause.txt).
+///
+/// Called from inside the pool (a task that itself splits its work, as a trajectory longer than
+/// a chunk does in `hapg_correction`), the threads are awake already, and a broadcast would
+/// make the caller wait until the other thread had run its copy, which it does only once its
+/// own task is done. There the work goes to rayon's work stealing instead.
 fn run_tasks<T: Send>(n_tasks: usize, run: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    if n_tasks > 1 && rayon::current_thread_index().is_some() {
+        return (0..n_tasks).into_par_iter().map(&run).collect();
+    }
     match pool() {
         Some(pool) if n_tasks > 1 => {
             let next = AtomicUsize::new(0);
