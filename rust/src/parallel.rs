@@ -66,7 +66,7 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
 /// counter; each result goes to its task's slot, so the order of the results, and every bit of
 /// what callers add up from them, does not depend on which thread ran what. In training the
 /// pool sleeps through each batch of env steps; a parallel iterator then wakes the threads one
-/// after the other, and a 2-thread HAPG correction took 2.6 ms after a pause against 1.7 ms
+/// after the other, and a 2-thread HAPG correction took 2.8 ms after a pause against 2.1-2.4 ms
 /// this way (`benchmarks/bench_pause.py`; benchmarks/results_pause.txt).
 ///
 /// Called from inside the pool (a task that itself splits its work, as a trajectory longer than
