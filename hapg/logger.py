@@ -84,9 +84,11 @@ class Logger:
         """Write the TensorBoard events that :meth:`dump` queued.
 
         A dump queues its own events and writes any older ones: tensorboardX's add_scalar
-        takes about 0.1 ms (a cProfile of a Walker2d HAPG run put it at 1.3 ms per iteration),
-        and the training loop calls this while the sampler waits for its last worker, when a
-        core is idle. With fewer than two workers that moment never comes, and each dump
+        takes about 0.1 ms (98 µs here by ``python -c "import tempfile, timeit, tensorboardX;
+        w = tensorboardX.SummaryWriter(tempfile.mkdtemp()); print(timeit.timeit(lambda:
+        w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a dozen keys cost more than
+        a millisecond per iteration, and the training loop calls this while the sampler waits
+        for its last worker, when a core is idle. With fewer than two workers that moment never comes, and each dump
         writes the iteration before it. :meth:`close` writes what is left.
         """
         if self._tensorboard is None:

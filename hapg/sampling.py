@@ -26,7 +26,6 @@ thread pool is sized to one thread.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import signal
 import time
 import traceback
@@ -215,9 +214,6 @@ def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy)
     made.close()
 
 
-_POLL_SECONDS = 0.05  # the longest a parent polls for the last workers of one call
-
-
 class WorkerError(RuntimeError):
     """A worker process failed; the message carries its traceback."""
 
@@ -334,33 +330,21 @@ class Sampler:
     def _collect(
         self, active: list[int], while_waiting: Callable[[], None] | None
     ) -> list[tuple[Batch, RolloutStats]]:
-        """The results of workers ``active``, in worker order, whatever order they come in.
-
-        Once a worker has returned, its core is free, and the parent polls for the rest
-        instead of sleeping until they write: on a VM, a process that has slept through a
-        batch can take a large part of a millisecond to wake, against the 30-60 ms of an inner
-        HAPG batch. It polls only while a core is free (by the process's CPU affinity, which
-        does not see other load or cgroup quotas), and for at most ``_POLL_SECONDS`` per call.
-        """
+        """The results of workers ``active``, in worker order, whatever order they come in,
+        calling ``while_waiting`` once when some have come in and others have not."""
         results: dict[int, tuple[Batch, RolloutStats]] = {}
         pending = {self._conns[w]: w for w in active}
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-        poll_until: float | None = None
         while pending:
-            polling = (
-                poll_until is not None and len(pending) < cores and time.perf_counter() < poll_until
-            )
-            for ready in wait(list(pending), 0.0 if polling else None):
+            for ready in wait(list(pending)):
                 conn: Connection = ready  # type: ignore[assignment]
                 results[pending.pop(conn)] = self._receive(conn)
-            if poll_until is None and len(pending) < len(active):
-                if while_waiting is not None and pending:
-                    try:
-                        while_waiting()
-                    except BaseException:
-                        self.close()  # results still in flight would reach the next call
-                        raise
-                poll_until = time.perf_counter() + _POLL_SECONDS
+            if while_waiting is not None and pending:
+                try:
+                    while_waiting()
+                except BaseException:
+                    self.close()  # results still in flight would reach the next call
+                    raise
+                while_waiting = None
         return [results[w] for w in active]
 
     def close(self) -> None:

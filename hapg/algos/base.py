@@ -362,7 +362,7 @@ class Algorithm:
 
     def _set_state(self, state: dict[str, Any]) -> None:
         self.policy.set_params(state["theta"])
-        if self.baseline is not None and state["baseline"]:
+        if self.baseline is not None:
             self.baseline.set_state(state["baseline"])
         self._set_algo_state(state["algo"])
         self.num_timesteps, self.iteration, calls = state["counters"]
