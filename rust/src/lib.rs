@@ -1,6 +1,7 @@
 //! hapg_core: exact policy log-probs, gradients, Hessian-vector products and the Hessian-aided
 //! policy-gradient correction of Shen et al. (ICML 2019), over flat batches of trajectories.
 //!
+//! - `gemm`: the matrix products of the MLP passes;
 //! - [`mlp`]: the tanh MLP on chunks of samples, with real and dual-number passes;
 //! - [`policy`]: the Gaussian and categorical heads;
 //! - [`batch`]: a policy and its checked, batched calls;
@@ -10,6 +11,7 @@
 pub mod activation;
 pub mod batch;
 pub mod error;
+mod gemm;
 pub mod mlp;
 pub mod parallel;
 pub mod policy;

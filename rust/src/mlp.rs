@@ -13,325 +13,7 @@
 
 use crate::activation::tanh_in_place;
 use crate::error::{Error, Result};
-
-/// A read-only column-major matrix in a slice, with any strides (a transposed view has row
-/// stride > 1 and column stride 1).
-#[derive(Clone, Copy)]
-struct View<'a> {
-    data: &'a [f64],
-    rows: usize,
-    cols: usize,
-    row_stride: usize,
-    col_stride: usize,
-}
-
-/// Whether `data` holds a `(rows, cols)` matrix.
-fn fits(data: &[f64], rows: usize, cols: usize) -> bool {
-    rows.checked_mul(cols)
-        .is_some_and(|size| data.len() >= size)
-}
-
-/// Column-major `(rows, cols)` view of `data`.
-fn view(data: &[f64], rows: usize, cols: usize) -> View<'_> {
-    assert!(fits(data, rows, cols), "view larger than its buffer");
-    View {
-        data,
-        rows,
-        cols,
-        row_stride: 1,
-        col_stride: rows,
-    }
-}
-
-/// View of the transpose of the column-major `(rows, cols)` matrix in `data`: shape `(cols, rows)`.
-fn view_t(data: &[f64], rows: usize, cols: usize) -> View<'_> {
-    assert!(fits(data, rows, cols), "view larger than its buffer");
-    View {
-        data,
-        rows: cols,
-        cols: rows,
-        row_stride: rows,
-        col_stride: 1,
-    }
-}
-
-/// `c = alpha · a · b + beta · c`, with `c` column-major `(a.rows, b.cols)`.
-///
-/// This is matrixmultiply's dgemm, the kernel nalgebra runs for its own dynamic f64 products.
-/// hapg calls it directly: nalgebra's fallback for matrices with a side of 5 or less indexes
-/// strided (transposed) views out of bounds (nalgebra 0.35, `blas_uninit.rs`, `axcpy_uninit`).
-fn gemm(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
-    assert!(
-        a.cols == b.rows && c.len() >= a.rows * b.cols,
-        "gemm: shapes do not match"
-    );
-    if a.rows == 0 || b.cols == 0 {
-        return;
-    }
-    if b.cols == 1 && a.row_stride == 1 && beta == 0.0 {
-        // One sample through a layer (the sampling loop).
-        gemv(c, alpha, a, b);
-        return;
-    }
-    if b.cols <= FEW || (a.cols <= FEW && a.row_stride == 1) {
-        // A product with a handful of samples (or a tiny inner dimension): matrixmultiply would
-        // first pack all of A, which costs more than the product itself.
-        gemm_few(c, alpha, a, b, beta);
-        return;
-    }
-    // SAFETY: the asserts above and in `view`/`view_t` keep every index of the three matrices,
-    // (rows − 1)·row_stride + (cols − 1)·col_stride, inside its slice; `c` does not alias `a`
-    // or `b` because it is borrowed mutably.
-    unsafe {
-        matrixmultiply::dgemm(
-            a.rows,
-            a.cols,
-            b.cols,
-            alpha,
-            a.data.as_ptr(),
-            a.row_stride as isize,
-            a.col_stride as isize,
-            b.data.as_ptr(),
-            b.row_stride as isize,
-            b.col_stride as isize,
-            beta,
-            c.as_mut_ptr(),
-            1,
-            a.rows as isize,
-        );
-    }
-}
-
-/// `y = alpha · A · x` for a column-major `A` and a column `x`: one sample through a layer.
-///
-/// Rows go in blocks of R (64, 32, 16 or 8, the largest that fits) whose sums stay in registers
-/// while every column of A streams past once; a ragged end is one more block, overlapping the
-/// previous one, of which only the new rows are kept. Narrower outputs (below 8) take a block
-/// of their exact width. Each row's sum runs over the columns in order.
-fn gemv(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-    /// `acc += xk · col`, fused where the CPU has FMA.
-    #[inline(always)]
-    fn axpy<const FMA: bool>(acc: &mut [f64], xk: f64, col: &[f64]) {
-        for (s, c) in acc.iter_mut().zip(col) {
-            *s = if FMA { xk.mul_add(*c, *s) } else { *s + xk * c };
-        }
-    }
-    #[inline(always)]
-    fn block<const R: usize, const FMA: bool>(
-        y: &mut [f64],
-        r0: usize,
-        keep_from: usize,
-        alpha: f64,
-        a: &View<'_>,
-        x: &View<'_>,
-    ) {
-        let mut acc = [0.0f64; R];
-        for k in 0..a.cols {
-            let xk = alpha * x.data[k * x.row_stride];
-            let start = k * a.col_stride + r0;
-            let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
-            axpy::<FMA>(&mut acc, xk, col);
-        }
-        y[r0 + keep_from..r0 + R].copy_from_slice(&acc[keep_from..]);
-    }
-    #[inline(always)]
-    fn blocks<const R: usize, const FMA: bool>(
-        y: &mut [f64],
-        alpha: f64,
-        a: &View<'_>,
-        x: &View<'_>,
-    ) {
-        let m = a.rows;
-        let mut r0 = 0;
-        while r0 + R <= m {
-            block::<R, FMA>(y, r0, 0, alpha, a, x);
-            r0 += R;
-        }
-        if r0 < m {
-            block::<R, FMA>(y, m - R, R - (m - r0), alpha, a, x);
-        }
-    }
-    /// All `m ≤ R` rows in one block, so that A is read once: each column is read as R
-    /// entries, the rows past `m` being the next column's first entries, whose sums are dropped.
-    /// The last columns, where that would run past A's end, take a plain loop.
-    #[inline(always)]
-    fn padded<const R: usize, const FMA: bool>(
-        y: &mut [f64],
-        alpha: f64,
-        a: &View<'_>,
-        x: &View<'_>,
-    ) {
-        let m = a.rows;
-        let mut acc = [0.0f64; R];
-        let full = if a.data.len() >= R {
-            ((a.data.len() - R) / a.col_stride + 1).min(a.cols)
-        } else {
-            0
-        };
-        for k in 0..full {
-            let xk = alpha * x.data[k * x.row_stride];
-            let start = k * a.col_stride;
-            let col: &[f64; R] = a.data[start..start + R].try_into().expect("R rows");
-            axpy::<FMA>(&mut acc, xk, col);
-        }
-        for k in full..a.cols {
-            let xk = alpha * x.data[k * x.row_stride];
-            let col = &a.data[k * a.col_stride..k * a.col_stride + m];
-            axpy::<FMA>(&mut acc[..m], xk, col);
-        }
-        y[..m].copy_from_slice(&acc[..m]);
-    }
-    #[inline(always)]
-    fn run<const FMA: bool, const WIDE: bool>(
-        y: &mut [f64],
-        alpha: f64,
-        a: &View<'_>,
-        x: &View<'_>,
-    ) {
-        let m = a.rows;
-        if WIDE && m > 64 && m <= 128 && !m.is_multiple_of(8) {
-            // 32 vector registers hold up to 16 blocks of 8 sums (AVX-512).
-            match m.div_ceil(8) {
-                9 => return padded::<72, FMA>(y, alpha, a, x),
-                10 => return padded::<80, FMA>(y, alpha, a, x),
-                11 => return padded::<88, FMA>(y, alpha, a, x),
-                12 => return padded::<96, FMA>(y, alpha, a, x),
-                13 => return padded::<104, FMA>(y, alpha, a, x),
-                14 => return padded::<112, FMA>(y, alpha, a, x),
-                15 => return padded::<120, FMA>(y, alpha, a, x),
-                _ => return padded::<128, FMA>(y, alpha, a, x),
-            }
-        }
-        match m {
-            64.. => blocks::<64, FMA>(y, alpha, a, x),
-            32.. => blocks::<32, FMA>(y, alpha, a, x),
-            16.. => blocks::<16, FMA>(y, alpha, a, x),
-            8.. => blocks::<8, FMA>(y, alpha, a, x),
-            7 => block::<7, FMA>(y, 0, 0, alpha, a, x),
-            6 => block::<6, FMA>(y, 0, 0, alpha, a, x),
-            5 => block::<5, FMA>(y, 0, 0, alpha, a, x),
-            4 => block::<4, FMA>(y, 0, 0, alpha, a, x),
-            3 => block::<3, FMA>(y, 0, 0, alpha, a, x),
-            2 => block::<2, FMA>(y, 0, 0, alpha, a, x),
-            _ => block::<1, FMA>(y, 0, 0, alpha, a, x),
-        }
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,fma")]
-    fn run_avx512(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-        run::<true, true>(y, alpha, a, x);
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn run_avx2(y: &mut [f64], alpha: f64, a: &View<'_>, x: &View<'_>) {
-        run::<true, false>(y, alpha, a, x);
-    }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
-        unsafe { run_avx512(y, alpha, a, x) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-        unsafe { run_avx2(y, alpha, a, x) };
-        return;
-    }
-    run::<false, false>(y, alpha, a, x);
-}
-
-/// Widths up to this take [`gemm_few`].
-const FEW: usize = 4;
-
-/// `c = alpha · a · b + beta · c` for a `b` with few columns or an `a` with few columns.
-/// A column-major `a` is summed column by column into `c` (`c[:, j] += (alpha b[k, j]) a[:, k]`);
-/// a row-major `a` (a transposed view) gives each entry as a dot product of a row with a column.
-/// Each output's sum runs in a fixed order, and no path uses fused multiply-adds, so this
-/// kernel gives the same bits on every machine (matrixmultiply's kernels are picked per CPU).
-fn gemm_few(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
-    #[inline(always)]
-    fn kernel(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
-        let m = a.rows;
-        for j in 0..b.cols {
-            let cj = &mut c[j * m..(j + 1) * m];
-            if beta == 0.0 {
-                cj.fill(0.0);
-            } else if beta != 1.0 {
-                cj.iter_mut().for_each(|x| *x *= beta);
-            }
-            let bj = |k: usize| b.data[k * b.row_stride + j * b.col_stride];
-            if a.row_stride == 1 {
-                let col = |k: usize| &a.data[k * a.col_stride..k * a.col_stride + m];
-                // Four columns at a time: `c` is loaded and stored a quarter as often, and the
-                // additions run in the same order as one column at a time (same bits).
-                let mut k = 0;
-                while k + 4 <= a.cols {
-                    let (b0, b1, b2, b3) = (
-                        alpha * bj(k),
-                        alpha * bj(k + 1),
-                        alpha * bj(k + 2),
-                        alpha * bj(k + 3),
-                    );
-                    let (a0, a1, a2, a3) = (col(k), col(k + 1), col(k + 2), col(k + 3));
-                    for (i, x) in cj.iter_mut().enumerate() {
-                        *x = *x + b0 * a0[i] + b1 * a1[i] + b2 * a2[i] + b3 * a3[i];
-                    }
-                    k += 4;
-                }
-                for k in k..a.cols {
-                    let bkj = alpha * bj(k);
-                    cj.iter_mut()
-                        .zip(col(k))
-                        .for_each(|(x, aik)| *x += bkj * aik);
-                }
-            } else {
-                // Rows of `a` are contiguous (col_stride 1); 8 partial sums keep the lanes busy.
-                let bcol: Vec<f64> = (0..a.cols).map(bj).collect();
-                for (i, x) in cj.iter_mut().enumerate() {
-                    let row = &a.data[i * a.row_stride..i * a.row_stride + a.cols];
-                    let mut acc = [0.0; 8];
-                    let mut chunks = row.chunks_exact(8).zip(bcol.chunks_exact(8));
-                    for (r, q) in &mut chunks {
-                        for l in 0..8 {
-                            acc[l] += r[l] * q[l];
-                        }
-                    }
-                    let tail = row.len() - row.len() % 8;
-                    for k in tail..row.len() {
-                        acc[0] += row[k] * bcol[k];
-                    }
-                    let dot = ((acc[0] + acc[1]) + (acc[2] + acc[3]))
-                        + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
-                    *x += alpha * dot;
-                }
-            }
-        }
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn kernel_avx512(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
-        kernel(c, alpha, a, b, beta);
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn kernel_avx2(c: &mut [f64], alpha: f64, a: &View<'_>, b: &View<'_>, beta: f64) {
-        kernel(c, alpha, a, b, beta);
-    }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
-        unsafe { kernel_avx512(c, alpha, a, b, beta) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2, checked just above.
-        unsafe { kernel_avx2(c, alpha, a, b, beta) };
-        return;
-    }
-    kernel(c, alpha, a, b, beta);
-}
+use crate::gemm::{gemm, view, view_t, Output};
 
 /// Where one layer's parameters sit in θ.
 #[derive(Debug, Clone, Copy)]
@@ -420,7 +102,7 @@ impl Mlp {
             let input = if l == 0 { x } else { &outs[l - 1] };
             let mut z = vec![0.0; layer.fan_out * n];
             let wt = view(layer.weights(theta), layer.fan_out, layer.fan_in);
-            gemm(&mut z, 1.0, &wt, &view(input, layer.fan_in, n), 0.0);
+            gemm(&mut z, &wt, &view(input, layer.fan_in, n), Output::Set);
             add_bias(&mut z, layer.bias(theta));
             if l + 1 < self.layers.len() {
                 tanh_in_place(&mut z);
@@ -448,17 +130,16 @@ impl Mlp {
             let (gw, gb) =
                 grad[layer.offset..layer.offset + layer.num_params()].split_at_mut(fi * fo);
             // ∂/∂W_lᵀ += G Aᵀ
-            gemm(gw, 1.0, &view(&adj, fo, n), &view_t(input, fi, n), 1.0);
+            gemm(gw, &view(&adj, fo, n), &view_t(input, fi, n), Output::Add);
             add_row_sums(gb, &adj, fo, n);
             if l > 0 {
                 // G_A = W_l G, then through tanh: ⊙ (1 − A²)
                 let mut prev = vec![0.0; fi * n];
                 gemm(
                     &mut prev,
-                    1.0,
                     &view_t(layer.weights(theta), fo, fi),
                     &view(&adj, fo, n),
-                    0.0,
+                    Output::Set,
                 );
                 for (g, a) in prev.iter_mut().zip(input) {
                     *g *= 1.0 - a * a;
@@ -480,18 +161,17 @@ impl Mlp {
             if l == 0 {
                 // The input does not depend on θ: Z = Wᵀx, Ż = Ẇᵀx.
                 let (z_val, z_tan) = z.split_at_mut(fo * n);
-                gemm(z_val, 1.0, &wt, &view(x, fi, n), 0.0);
-                gemm(z_tan, 1.0, &wt_dot, &view(x, fi, n), 0.0);
+                gemm(z_val, &wt, &view(x, fi, n), Output::Set);
+                gemm(z_tan, &wt_dot, &view(x, fi, n), Output::Set);
             } else {
                 // [Z | Ż] = Wᵀ [A | Ȧ], then Ż += Ẇᵀ A.
                 let input = &outs[l - 1];
-                gemm(&mut z, 1.0, &wt, &view(input, fi, 2 * n), 0.0);
+                gemm(&mut z, &wt, &view(input, fi, 2 * n), Output::Set);
                 gemm(
                     &mut z[fo * n..],
-                    1.0,
                     &wt_dot,
                     &view(&input[..fi * n], fi, n),
-                    1.0,
+                    Output::Add,
                 );
             }
             let (z_val, z_tan) = z.split_at_mut(fo * n);
@@ -540,24 +220,27 @@ impl Mlp {
                 let a_cols = &input_val[c0 * fi..c1 * fi];
                 gemm(
                     gw,
-                    1.0,
                     &view(g_cols, fo, c1 - c0),
                     &view_t(a_cols, fi, c1 - c0),
-                    1.0,
+                    Output::Add,
                 );
                 add_row_sums(gb, g_cols, fo, c1 - c0);
             }
             // tangent: Ġ Aᵀ + G Ȧᵀ = [Ġ | G] · [A | Ȧ]ᵀ (Ȧ = 0 for the input layer)
             if l == 0 {
-                gemm(gw_dot, 1.0, &view(adj_tan, fo, n), &view_t(x, fi, n), 1.0);
+                gemm(
+                    gw_dot,
+                    &view(adj_tan, fo, n),
+                    &view_t(x, fi, n),
+                    Output::Add,
+                );
             } else {
                 let input = &outs[l - 1];
                 gemm(
                     gw_dot,
-                    1.0,
                     &view(&adj, fo, 2 * n),
                     &view_t(input, fi, 2 * n),
-                    1.0,
+                    Output::Add,
                 );
             }
             add_row_sums(gb_dot, adj_tan, fo, n);
@@ -566,9 +249,14 @@ impl Mlp {
                 // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
                 let mut prev = vec![0.0; fi * 2 * n];
                 let w = view_t(layer.weights(theta), fo, fi);
-                gemm(&mut prev, 1.0, &w, &view(&adj, fo, 2 * n), 0.0);
+                gemm(&mut prev, &w, &view(&adj, fo, 2 * n), Output::Set);
                 let w_dot = view_t(layer.weights(v), fo, fi);
-                gemm(&mut prev[..fi * n], 1.0, &w_dot, &view(adj_val, fo, n), 1.0);
+                gemm(
+                    &mut prev[..fi * n],
+                    &w_dot,
+                    &view(adj_val, fo, n),
+                    Output::Add,
+                );
                 // Through tanh: G_Z = G_A (1 − A²), Ġ_Z = Ġ_A (1 − A²) − 2 G_A A Ȧ.
                 let (a_val, a_tan) = input.split_at(fi * n);
                 let (p_tan, p_val) = prev.split_at_mut(fi * n);
