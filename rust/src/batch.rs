@@ -13,7 +13,7 @@
 //! Every public method checks its input and returns [`Error`] instead of panicking.
 
 use crate::error::{check_finite, shape_str, Error, Result};
-use crate::mlp::{Mlp, ValueSink};
+use crate::mlp::{Mlp, Scratch, ValueSink};
 use crate::parallel::{fold_chunks, fold_items, map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
 use std::ops::Range;
@@ -641,7 +641,7 @@ impl<H: Head> Policy<H> {
         let (tan_mlp, tan_extra) = grad_dot.split_at_mut(d_mlp);
         // The dual adjoint of the output, [tangent | value], seeded sink by sink so that the
         // head's own parameters get each sink's value share too.
-        let mut adj = vec![0.0; 2 * k * n];
+        let mut adj = Scratch::zeros(2 * k * n);
         let (adj_tan, adj_val) = adj.split_at_mut(k * n);
         let mut mlp_sinks = Vec::with_capacity(sinks.len());
         for sink in sinks.iter_mut() {
@@ -689,7 +689,7 @@ struct Batch<'a, A> {
 
 /// A chunk's dual activations and `t_h = ∇ℓ_h · v`.
 struct DualTrace {
-    outs: Vec<Vec<f64>>,
+    outs: Vec<Scratch>,
     lp_dot: Vec<f64>,
 }
 

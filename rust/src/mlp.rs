@@ -14,6 +14,8 @@
 use crate::activation::tanh_in_place;
 use crate::error::{Error, Result};
 use crate::gemm::{gemm, view, view_t, Output};
+use std::cell::RefCell;
+use std::ops::{Deref, DerefMut};
 
 /// Where one layer's parameters sit in θ.
 #[derive(Debug, Clone, Copy)]
@@ -151,11 +153,12 @@ impl Mlp {
 
     /// Dual forward pass at θ + εv on `x` `(in, n)`. Returns each layer's output as a dual
     /// buffer `(fan_out, 2n)` = `[value | tangent]`.
-    pub fn dual_forward(&self, theta: &[f64], v: &[f64], x: &[f64], n: usize) -> Vec<Vec<f64>> {
-        let mut outs: Vec<Vec<f64>> = Vec::with_capacity(self.layers.len());
+    pub fn dual_forward(&self, theta: &[f64], v: &[f64], x: &[f64], n: usize) -> Vec<Scratch> {
+        let mut outs: Vec<Scratch> = Vec::with_capacity(self.layers.len());
         for (l, layer) in self.layers.iter().enumerate() {
             let (fi, fo) = (layer.fan_in, layer.fan_out);
-            let mut z = vec![0.0; fo * 2 * n];
+            // Every entry is set by the products below.
+            let mut z = Scratch::unset(fo * 2 * n);
             let wt = view(layer.weights(theta), fo, fi);
             let wt_dot = view(layer.weights(v), fo, fi);
             if l == 0 {
@@ -200,8 +203,8 @@ impl Mlp {
         v: &[f64],
         x: &[f64],
         n: usize,
-        outs: &[Vec<f64>],
-        adj_out: Vec<f64>,
+        outs: &[Scratch],
+        adj_out: Scratch,
         sinks: &mut [ValueSink<'_>],
         grad_dot: &mut [f64],
     ) {
@@ -247,7 +250,8 @@ impl Mlp {
             if l > 0 {
                 let input = &outs[l - 1];
                 // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
-                let mut prev = vec![0.0; fi * 2 * n];
+                // Every entry is set by the first product.
+                let mut prev = Scratch::unset(fi * 2 * n);
                 let w = view_t(layer.weights(theta), fo, fi);
                 gemm(&mut prev, &w, &view(&adj, fo, 2 * n), Output::Set);
                 let w_dot = view_t(layer.weights(v), fo, fi);
@@ -269,6 +273,72 @@ impl Mlp {
                 adj = prev;
             }
         }
+    }
+}
+
+/// A chunk's buffer from a per-thread list of spares, so that the chunks of a batched call
+/// reuse the same few buffers instead of each asking for zeroed memory: zeroing them was 5 % of
+/// a Walker2d-net `hapg_terms` under `perf record`. A dropped buffer goes back to its thread's list.
+pub struct Scratch(Vec<f64>);
+
+/// Spares kept per thread; a dual pass holds about two per layer at once.
+const SPARES: usize = 16;
+
+thread_local! {
+    static SPARE: RefCell<Vec<Vec<f64>>> = const { RefCell::new(Vec::new()) };
+}
+
+impl Scratch {
+    /// `len` values left from earlier use: only for outputs that are then set entry by entry.
+    pub fn unset(len: usize) -> Self {
+        let spare = SPARE.with(|list| {
+            let mut list = list.borrow_mut();
+            // The shortest spare that is long enough, so that each size keeps its buffers.
+            let best = (0..list.len())
+                .filter(|&i| list[i].len() >= len)
+                .min_by_key(|&i| list[i].len());
+            best.map(|i| list.swap_remove(i))
+        });
+        match spare {
+            Some(mut values) => {
+                values.truncate(len);
+                Scratch(values)
+            }
+            None => Scratch(vec![0.0; len]),
+        }
+    }
+
+    /// `len` zeros.
+    pub fn zeros(len: usize) -> Self {
+        let mut buffer = Self::unset(len);
+        buffer.0.fill(0.0);
+        buffer
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let values = std::mem::take(&mut self.0);
+        // `try_with`: a thread that is exiting has no list left to give back to.
+        let _ = SPARE.try_with(|list| {
+            let mut list = list.borrow_mut();
+            if list.len() < SPARES {
+                list.push(values);
+            }
+        });
+    }
+}
+
+impl Deref for Scratch {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        &self.0
+    }
+}
+
+impl DerefMut for Scratch {
+    fn deref_mut(&mut self) -> &mut [f64] {
+        &mut self.0
     }
 }
 
