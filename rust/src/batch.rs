@@ -266,6 +266,7 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let (theta_mlp, extra) = self.split(theta);
+        let theta_rev = self.mlp.reverse_weights(theta_mlp);
         let d_mlp = self.mlp.num_params();
         Ok(sum_over_chunks(n, self.num_params(), |r, acc| {
             let x = self.rows(obs, &r);
@@ -281,7 +282,7 @@ impl<H: Head> Policy<H> {
                 acc_extra,
             );
             self.mlp
-                .backward(theta_mlp, x, r.len(), &outs, adj, acc_mlp);
+                .backward(&theta_rev, x, r.len(), &outs, adj, acc_mlp);
         }))
     }
 
@@ -304,6 +305,7 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let d = self.num_params();
+        let batch = Batch::new(self, theta, v, obs, actions);
         let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
             let trace = self.dual_forward(theta, v, obs, actions, &r);
             let (g, hv) = acc.split_at_mut(d);
@@ -312,15 +314,7 @@ impl<H: Head> Policy<H> {
                 cols: 0..r.len(),
                 grad: g,
             }];
-            let (w, batch) = (
-                &weights[r.clone()],
-                Batch {
-                    theta,
-                    v,
-                    obs,
-                    actions,
-                },
-            );
+            let w = &weights[r.clone()];
             self.dual_backward(&batch, &r, &trace, w, &zeros, &mut sinks, hv);
         });
         Ok(sums.split_off(d))
@@ -443,12 +437,7 @@ impl<H: Head> Policy<H> {
         weights: &[f64],
         starts: &[usize],
     ) -> (Vec<f64>, Vec<f64>) {
-        let batch = Batch {
-            theta,
-            v,
-            obs,
-            actions,
-        };
+        let batch = Batch::new(self, theta, v, obs, actions);
         let parts = fold_chunks(
             n,
             || TermsPart::new(self.num_params()),
@@ -628,8 +617,8 @@ impl<H: Head> Policy<H> {
         sinks: &mut [ValueSink<'_>],
         grad_dot: &mut [f64],
     ) {
-        let (theta_mlp, extra) = self.split(batch.theta);
-        let (v_mlp, extra_dot) = self.split(batch.v);
+        let (_, extra) = self.split(batch.theta);
+        let (_, extra_dot) = self.split(batch.v);
         let (n, k, d_mlp) = (r.len(), self.head.out_dim(), self.mlp.num_params());
         let (out, out_dot) = trace
             .outs
@@ -667,8 +656,8 @@ impl<H: Head> Policy<H> {
             });
         }
         self.mlp.dual_backward(
-            theta_mlp,
-            v_mlp,
+            &batch.theta_rev,
+            &batch.v_rev,
             self.rows(batch.obs, r),
             n,
             &trace.outs,
@@ -685,6 +674,30 @@ struct Batch<'a, A> {
     v: &'a [f64],
     obs: &'a [f64],
     actions: &'a [A],
+    /// [`Mlp::reverse_weights`] of θ_mlp and v_mlp, for the reverse pass.
+    theta_rev: Vec<f64>,
+    v_rev: Vec<f64>,
+}
+
+impl<'a, A> Batch<'a, A> {
+    fn new<H: Head<Action = A>>(
+        policy: &Policy<H>,
+        theta: &'a [f64],
+        v: &'a [f64],
+        obs: &'a [f64],
+        actions: &'a [A],
+    ) -> Self {
+        let (theta_mlp, _) = policy.split(theta);
+        let (v_mlp, _) = policy.split(v);
+        Batch {
+            theta,
+            v,
+            obs,
+            actions,
+            theta_rev: policy.mlp.reverse_weights(theta_mlp),
+            v_rev: policy.mlp.reverse_weights(v_mlp),
+        }
+    }
 }
 
 /// A chunk's dual activations and `t_h = ∇ℓ_h · v`.

@@ -114,11 +114,30 @@ impl Mlp {
         outs
     }
 
+    /// θ_mlp with each weight matrix `W_l` stored in column order instead of row order, at the
+    /// same offsets (biases zero): the reverse passes multiply by `W_l`, and the products read
+    /// their left operand by columns. Made once per batched call, not once per chunk (the copy
+    /// per chunk was 4 % of a Walker2d-net `hapg_terms` under `perf record`).
+    pub fn reverse_weights(&self, theta: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.num_params];
+        for layer in &self.layers {
+            let (fi, fo) = (layer.fan_in, layer.fan_out);
+            let w = layer.weights(theta);
+            let w_rev = &mut out[layer.offset..layer.offset + fi * fo];
+            for (o, column) in w_rev.chunks_exact_mut(fi).enumerate() {
+                for (i, x) in column.iter_mut().enumerate() {
+                    *x = w[i * fo + o];
+                }
+            }
+        }
+        out
+    }
+
     /// Reverse pass. `outs` comes from [`Mlp::forward`]; `adj_out` `(out, n)` holds ∂f/∂(output)
-    /// and is consumed. Adds ∂f/∂θ_mlp into `grad`.
+    /// and is consumed. Adds ∂f/∂θ_mlp into `grad`. `theta_rev` is [`Mlp::reverse_weights`] of θ_mlp.
     pub fn backward(
         &self,
-        theta: &[f64],
+        theta_rev: &[f64],
         x: &[f64],
         n: usize,
         outs: &[Vec<f64>],
@@ -139,7 +158,7 @@ impl Mlp {
                 let mut prev = vec![0.0; fi * n];
                 gemm(
                     &mut prev,
-                    &view_t(layer.weights(theta), fo, fi),
+                    &view(layer.weights(theta_rev), fi, fo),
                     &view(&adj, fo, n),
                     Output::Set,
                 );
@@ -196,11 +215,12 @@ impl Mlp {
     /// dual adjoint of the output, `[tangent | value]`, and is consumed. Adds the tangent of
     /// ∂f/∂θ_mlp into `grad_dot`, and the value of each sample's share of ∂f/∂θ_mlp into the sink
     /// whose columns hold that sample (the sinks split `0..n` into consecutive ranges).
+    /// `theta_rev` and `v_rev` are [`Mlp::reverse_weights`] of θ_mlp and v_mlp.
     #[allow(clippy::too_many_arguments)]
     pub fn dual_backward(
         &self,
-        theta: &[f64],
-        v: &[f64],
+        theta_rev: &[f64],
+        v_rev: &[f64],
         x: &[f64],
         n: usize,
         outs: &[Scratch],
@@ -252,9 +272,9 @@ impl Mlp {
                 // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
                 // Every entry is set by the first product.
                 let mut prev = Scratch::unset(fi * 2 * n);
-                let w = view_t(layer.weights(theta), fo, fi);
+                let w = view(layer.weights(theta_rev), fi, fo);
                 gemm(&mut prev, &w, &view(&adj, fo, 2 * n), Output::Set);
-                let w_dot = view_t(layer.weights(v), fo, fi);
+                let w_dot = view(layer.weights(v_rev), fi, fo);
                 gemm(
                     &mut prev[..fi * n],
                     &w_dot,
