@@ -13,7 +13,7 @@
 //! Every public method checks its input and returns [`Error`] instead of panicking.
 
 use crate::error::{check_finite, shape_str, Error, Result};
-use crate::mlp::{Mlp, Scratch, ValueSink};
+use crate::mlp::{Mlp, ReverseWeights, Scratch, ValueSink};
 use crate::parallel::{fold_chunks, fold_items, map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
 use std::ops::Range;
@@ -266,7 +266,7 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let (theta_mlp, extra) = self.split(theta);
-        let theta_rev = self.mlp.reverse_weights(theta_mlp);
+        let theta_rev = self.mlp.reverse_weights(theta_mlp, n);
         let d_mlp = self.mlp.num_params();
         Ok(sum_over_chunks(n, self.num_params(), |r, acc| {
             let x = self.rows(obs, &r);
@@ -305,7 +305,7 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let d = self.num_params();
-        let batch = Batch::new(self, theta, v, obs, actions);
+        let batch = Batch::new(self, theta, v, obs, actions, n);
         let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
             let trace = self.dual_forward(theta, v, obs, actions, &r);
             let (g, hv) = acc.split_at_mut(d);
@@ -437,7 +437,7 @@ impl<H: Head> Policy<H> {
         weights: &[f64],
         starts: &[usize],
     ) -> (Vec<f64>, Vec<f64>) {
-        let batch = Batch::new(self, theta, v, obs, actions);
+        let batch = Batch::new(self, theta, v, obs, actions, n);
         let parts = fold_chunks(
             n,
             || TermsPart::new(self.num_params()),
@@ -675,8 +675,8 @@ struct Batch<'a, A> {
     obs: &'a [f64],
     actions: &'a [A],
     /// [`Mlp::reverse_weights`] of θ_mlp and v_mlp, for the reverse pass.
-    theta_rev: Vec<f64>,
-    v_rev: Vec<f64>,
+    theta_rev: ReverseWeights<'a>,
+    v_rev: ReverseWeights<'a>,
 }
 
 impl<'a, A> Batch<'a, A> {
@@ -686,6 +686,7 @@ impl<'a, A> Batch<'a, A> {
         v: &'a [f64],
         obs: &'a [f64],
         actions: &'a [A],
+        n: usize,
     ) -> Self {
         let (theta_mlp, _) = policy.split(theta);
         let (v_mlp, _) = policy.split(v);
@@ -694,8 +695,8 @@ impl<'a, A> Batch<'a, A> {
             v,
             obs,
             actions,
-            theta_rev: policy.mlp.reverse_weights(theta_mlp),
-            v_rev: policy.mlp.reverse_weights(v_mlp),
+            theta_rev: policy.mlp.reverse_weights(theta_mlp, n),
+            v_rev: policy.mlp.reverse_weights(v_mlp, n),
         }
     }
 }

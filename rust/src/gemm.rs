@@ -400,7 +400,7 @@ fn gemv(y: &mut [f64], a: &View<'_>, x: &View<'_>) {
 }
 
 /// Widths up to this take [`gemm_few`].
-const FEW: usize = 4;
+pub(crate) const FEW: usize = 4;
 
 /// `c = a · b` or `c += a · b` for a `b` with few columns or an `a` with few columns.
 /// A column-major `a` is summed column by column into `c` (`c[:, j] += b[k, j] · a[:, k]`);

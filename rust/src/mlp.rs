@@ -13,7 +13,7 @@
 
 use crate::activation::tanh_in_place;
 use crate::error::{Error, Result};
-use crate::gemm::{gemm, view, view_t, Output};
+use crate::gemm::{gemm, view, view_t, Output, View, FEW};
 use std::cell::RefCell;
 use std::ops::{Deref, DerefMut};
 
@@ -114,11 +114,17 @@ impl Mlp {
         outs
     }
 
-    /// θ_mlp with each weight matrix `W_l` stored in column order instead of row order, at the
-    /// same offsets (biases zero): the reverse passes multiply by `W_l`, and the products read
-    /// their left operand by columns. Made once per batched call, not once per chunk (the copy
-    /// per chunk was 4 % of a Walker2d-net `hapg_terms` under `perf record`).
-    pub fn reverse_weights(&self, theta: &[f64]) -> Vec<f64> {
+    /// θ_mlp's weight matrices as the reverse passes of a call on `n` samples read them.
+    ///
+    /// The reverse passes multiply by `W_l`, and θ holds `W_l` in row order. For batches that
+    /// the blocked products take, θ_mlp is copied once per call with each `W_l` in column order,
+    /// since those products read their left operand by columns and would otherwise copy it for
+    /// every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under `perf record`). For a
+    /// handful of samples the copy would cost more than the products, and θ is read in place.
+    pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
+        if n <= FEW {
+            return ReverseWeights::InPlace(theta);
+        }
         let mut out = vec![0.0; self.num_params];
         for layer in &self.layers {
             let (fi, fo) = (layer.fan_in, layer.fan_out);
@@ -130,14 +136,14 @@ impl Mlp {
                 }
             }
         }
-        out
+        ReverseWeights::Copied(out)
     }
 
     /// Reverse pass. `outs` comes from [`Mlp::forward`]; `adj_out` `(out, n)` holds ∂f/∂(output)
     /// and is consumed. Adds ∂f/∂θ_mlp into `grad`. `theta_rev` is [`Mlp::reverse_weights`] of θ_mlp.
     pub fn backward(
         &self,
-        theta_rev: &[f64],
+        theta_rev: &ReverseWeights<'_>,
         x: &[f64],
         n: usize,
         outs: &[Vec<f64>],
@@ -158,7 +164,7 @@ impl Mlp {
                 let mut prev = vec![0.0; fi * n];
                 gemm(
                     &mut prev,
-                    &view(layer.weights(theta_rev), fi, fo),
+                    &theta_rev.w(layer),
                     &view(&adj, fo, n),
                     Output::Set,
                 );
@@ -219,8 +225,8 @@ impl Mlp {
     #[allow(clippy::too_many_arguments)]
     pub fn dual_backward(
         &self,
-        theta_rev: &[f64],
-        v_rev: &[f64],
+        theta_rev: &ReverseWeights<'_>,
+        v_rev: &ReverseWeights<'_>,
         x: &[f64],
         n: usize,
         outs: &[Scratch],
@@ -272,9 +278,9 @@ impl Mlp {
                 // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
                 // Every entry is set by the first product.
                 let mut prev = Scratch::unset(fi * 2 * n);
-                let w = view(layer.weights(theta_rev), fi, fo);
+                let w = theta_rev.w(layer);
                 gemm(&mut prev, &w, &view(&adj, fo, 2 * n), Output::Set);
-                let w_dot = view(layer.weights(v_rev), fi, fo);
+                let w_dot = v_rev.w(layer);
                 gemm(
                     &mut prev[..fi * n],
                     &w_dot,
@@ -292,6 +298,26 @@ impl Mlp {
                 }
                 adj = prev;
             }
+        }
+    }
+}
+
+/// The weight matrices `W_l` `(fan_in, fan_out)` for the reverse passes; see
+/// [`Mlp::reverse_weights`].
+pub enum ReverseWeights<'a> {
+    /// θ_mlp's layout with every `W_l` in column order.
+    Copied(Vec<f64>),
+    /// θ_mlp itself, `W_l` in row order.
+    InPlace(&'a [f64]),
+}
+
+impl ReverseWeights<'_> {
+    /// `W_l` of `layer`.
+    fn w(&self, layer: &Layer) -> View<'_> {
+        let (fi, fo) = (layer.fan_in, layer.fan_out);
+        match self {
+            ReverseWeights::Copied(copy) => view(layer.weights(copy), fi, fo),
+            ReverseWeights::InPlace(theta) => view_t(layer.weights(theta), fo, fi),
         }
     }
 }

@@ -74,11 +74,15 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
 /// make the caller wait until the other thread had run its copy, which it does only once its
 /// own task is done. There the work goes to rayon's work stealing instead.
 fn run_tasks<T: Send>(n_tasks: usize, run: impl Fn(usize) -> T + Sync) -> Vec<T> {
-    if n_tasks > 1 && rayon::current_thread_index().is_some() {
+    if n_tasks <= 1 {
+        // One sample, or one chunk: no thread is woken, and the pool is not even looked up.
+        return (0..n_tasks).map(run).collect();
+    }
+    if rayon::current_thread_index().is_some() {
         return (0..n_tasks).into_par_iter().map(&run).collect();
     }
     match pool() {
-        Some(pool) if n_tasks > 1 => {
+        Some(pool) => {
             let next = AtomicUsize::new(0);
             let slots: Vec<Mutex<Option<T>>> = (0..n_tasks).map(|_| Mutex::new(None)).collect();
             pool.broadcast(|_| loop {
@@ -108,45 +112,57 @@ pub fn map_chunks<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Ve
     run_tasks(ranges.len(), |c| f(ranges[c].clone()))
 }
 
+/// `0..n` cut into at most [`MAX_GROUPS`] groups of consecutive items, by `n` alone. The sizes
+/// differ by at most one (the larger groups first), so that threads taking groups one after the
+/// other end close together: with 40 chunks, groups of 3 and one of 1 left one of 2 threads
+/// with 21 chunks to the other's 19.
+fn groups(n: usize) -> Vec<Range<usize>> {
+    let count = n.clamp(1, MAX_GROUPS);
+    let (size, larger) = (n / count, n % count);
+    let mut start = 0;
+    (0..count)
+        .map(|g| {
+            let end = start + size + usize::from(g < larger);
+            let group = start..end;
+            start = end;
+            group
+        })
+        .collect()
+}
+
 /// Runs `step` on every chunk of `0..n`, group by group: each group of consecutive chunks
-/// starts from `init()` and visits its chunks in order. Returns the groups' states in order.
+/// (see [`groups`]) starts from `init()` and visits its chunks in order. Returns the groups'
+/// states in order.
 pub fn fold_chunks<S: Send>(
     n: usize,
     init: impl Fn() -> S + Sync,
     step: impl Fn(&mut S, Range<usize>) + Sync,
 ) -> Vec<S> {
     let ranges: Vec<Range<usize>> = chunks(n).collect();
-    let per_group = ranges.len().div_ceil(MAX_GROUPS).max(1);
-    let run_group = |group: &[Range<usize>]| {
+    let groups = groups(ranges.len());
+    run_tasks(groups.len(), |g| {
         let mut state = init();
-        group.iter().for_each(|r| step(&mut state, r.clone()));
+        ranges[groups[g].clone()]
+            .iter()
+            .for_each(|r| step(&mut state, r.clone()));
         state
-    };
-    if ranges.len() <= 1 {
-        return vec![run_group(&ranges)];
-    }
-    let groups: Vec<&[Range<usize>]> = ranges.chunks(per_group).collect();
-    run_tasks(groups.len(), |g| run_group(groups[g]))
+    })
 }
 
-/// Runs `step` on every item of `0..n` (a batch's trajectories, say), group by group: the items
-/// are cut into at most [`MAX_GROUPS`] groups of consecutive items, by `n` alone, and each group
-/// starts from `init()` and visits its items in order. Returns the groups' states in order.
+/// Runs `step` on every item of `0..n` (a batch's trajectories, say), group by group: each
+/// group of consecutive items (see [`groups`]) starts from `init()` and visits its items in
+/// order. Returns the groups' states in order.
 pub fn fold_items<S: Send>(
     n: usize,
     init: impl Fn() -> S + Sync,
     step: impl Fn(&mut S, usize) + Sync,
 ) -> Vec<S> {
-    let per_group = n.div_ceil(MAX_GROUPS).max(1);
-    let groups: Vec<Range<usize>> = (0..n.div_ceil(per_group).max(1))
-        .map(|g| g * per_group..((g + 1) * per_group).min(n))
-        .collect();
-    let run_group = |items: &Range<usize>| {
+    let groups = groups(n);
+    run_tasks(groups.len(), |g| {
         let mut state = init();
-        items.clone().for_each(|i| step(&mut state, i));
+        groups[g].clone().for_each(|i| step(&mut state, i));
         state
-    };
-    run_tasks(groups.len(), |g| run_group(&groups[g]))
+    })
 }
 
 /// `Σ_chunks f(chunk)` for a function that adds its chunk's share into a buffer of `len`
