@@ -216,11 +216,16 @@ impl<H: Head> Policy<H> {
         self.check_len("theta", theta.as_slice())?;
         let theta = theta.as_slice();
         let n = self.check_obs(obs, obs_shape)?;
-        let parts = map_chunks(n, |r| {
+        let mut parts = map_chunks(n, |r| {
             let mut outs = self.mlp.forward(theta, self.rows(obs, &r), r.len());
             outs.pop().unwrap_or_default()
         });
-        Ok(parts.concat())
+        // One chunk (one observation, in the sampling loop): its output is the result.
+        Ok(if parts.len() == 1 {
+            parts.pop().unwrap_or_default()
+        } else {
+            parts.concat()
+        })
     }
 
     /// `ℓ_i = log π_θ(a_i | s_i)` for every row.

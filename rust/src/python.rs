@@ -491,7 +491,9 @@ impl GaussianMLP {
         single: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         if single {
-            return Ok(values.into_pyarray(py).into_any());
+            // A new numpy array holding a copy: for a few values, cheaper than handing numpy
+            // the Vec to own.
+            return Ok(PyArray1::from_slice(py, &values).into_any());
         }
         let array = Array2::from_shape_vec((n, self.act_dim), values)
             .map_err(|e| PyValueError::new_err(e.to_string()))?;
