@@ -9,15 +9,15 @@
 //! The blocked kernels compute every entry of `a · b` as one sum over the inner index in
 //! increasing order, with fused multiply-adds from zero, and then store it or add it to `c`.
 //! The AVX-512 kernel and the portable one (which the compiler vectorizes, with AVX2 where the
-//! CPU has it) make that same sequence of roundings, so a batched call gives the same bits on
-//! every CPU with FMA. On a CPU without FMA the portable kernel's `mul_add` is done in software:
-//! the same bits, more slowly.
+//! CPU has it) make that same sequence of roundings, so a product has the same bits whichever
+//! kernel runs. On a CPU without FMA the portable kernel's `mul_add` is done in software: the
+//! same bits, more slowly.
 //!
 //! Why not a packing GEMM (matrixmultiply, which hapg used before): the products here are
 //! small (a chunk of 128 samples against a layer of at most a few hundred units), and packing
 //! both operands before each one cost about a third as much as the multiply-adds themselves
-//! (`perf record` of a Walker2d-net `hapg_terms` at N = 5000: 20 % of the time in packing, 45 %
-//! in the kernel). The blocked kernels read the operands where they are instead.
+//! (`perf record python benchmarks/time_terms.py walker2d 5000 4`: 20 % of the time in
+//! packing, 45 % in the kernel). The blocked kernels read the operands where they are instead.
 
 /// A read-only column-major matrix in a slice, with any strides (a transposed view has row
 /// stride > 1 and column stride 1).
