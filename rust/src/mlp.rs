@@ -119,8 +119,9 @@ impl Mlp {
     /// The reverse passes multiply by `W_l`, and θ holds `W_l` in row order. For batches that
     /// the blocked products take, θ_mlp is copied once per call with each `W_l` in column order,
     /// since those products read their left operand by columns and would otherwise copy it for
-    /// every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under `perf record` of `benchmarks/time_terms.py`). For a
-    /// handful of samples the copy would cost more than the products, and θ is read in place.
+    /// every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under `perf record` of
+    /// `benchmarks/time_terms.py`). For a handful of samples the copy would cost more than the
+    /// products, and θ is read in place.
     pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
         if n <= FEW {
             return ReverseWeights::InPlace(theta);
@@ -324,7 +325,8 @@ impl ReverseWeights<'_> {
 
 /// A chunk's buffer from a per-thread list of spares, so that the chunks of a batched call
 /// reuse the same few buffers instead of each asking for zeroed memory: zeroing them was 5 % of
-/// a Walker2d-net `hapg_terms` under `perf record` of `benchmarks/time_terms.py`. A dropped buffer goes back to its thread's list.
+/// a Walker2d-net `hapg_terms` under `perf record` of `benchmarks/time_terms.py`. A dropped
+/// buffer goes back to its thread's list.
 pub struct Scratch(Vec<f64>);
 
 /// Spares kept per thread; a dual pass holds about two per layer at once.
