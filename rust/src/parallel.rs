@@ -179,3 +179,33 @@ pub fn sum_over_chunks(
     }
     total
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The groups cover `0..n` in order, there are at most `MAX_GROUPS` (and at least one), and
+    /// their sizes differ by at most one, the larger first.
+    #[test]
+    fn groups_are_consecutive_and_near_equal() {
+        for n in 0..200 {
+            let groups = groups(n);
+            assert!(!groups.is_empty() && groups.len() <= MAX_GROUPS, "n = {n}");
+            assert_eq!(groups[0].start, 0);
+            assert_eq!(groups[groups.len() - 1].end, n);
+            for pair in groups.windows(2) {
+                assert_eq!(pair[0].end, pair[1].start, "n = {n}");
+                assert!(pair[0].len() >= pair[1].len(), "n = {n}");
+            }
+            let sizes: Vec<usize> = groups.iter().map(|g| g.len()).collect();
+            let (min, max) = (sizes.iter().min(), sizes.iter().max());
+            assert!(
+                max.zip(min).is_some_and(|(a, b)| a - b <= 1),
+                "n = {n}: {sizes:?}"
+            );
+        }
+        // The case that motivated the even cut: 40 chunks.
+        let sizes: Vec<usize> = groups(40).iter().map(|g| g.len()).collect();
+        assert_eq!(sizes, [[3; 8], [2; 8]].concat());
+    }
+}
