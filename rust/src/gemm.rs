@@ -10,8 +10,11 @@
 //! increasing order, with fused multiply-adds from zero, and then store it or add it to `c`.
 //! The AVX-512 kernel and the portable one (which the compiler vectorizes, with AVX2 where the
 //! CPU has it) make that same sequence of roundings, so a product has the same bits whichever
-//! kernel runs. On a CPU without FMA the portable kernel's `mul_add` is done in software: the
-//! same bits, more slowly.
+//! of them runs. [`gemv`] and [`gemm_few`] round differently (one fuses only where the CPU has
+//! FMA, the other never fuses), so a product's bits depend on its shape, never on the thread
+//! count. On an x86 CPU without FMA (before Haswell, or an emulator that does not offer it)
+//! every `mul_add` of the portable kernel is a call into the C library's software `fma`: the
+//! same bits, many times more slowly.
 //!
 //! Why not a packing GEMM (matrixmultiply, which hapg used before): the products here are
 //! small (a chunk of 128 samples against a layer of at most a few hundred units), and packing
@@ -78,6 +81,13 @@ pub(crate) fn gemm(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
     if a.rows == 0 || b.cols == 0 {
         return;
     }
+    if a.cols == 0 {
+        // An empty sum: the kernels below assume at least one column of `a`.
+        if out == Output::Set {
+            c[..a.rows * b.cols].fill(0.0);
+        }
+        return;
+    }
     if b.cols == 1 && a.row_stride == 1 && out == Output::Set {
         // One sample through a layer (the sampling loop).
         gemv(c, a, b);
@@ -95,6 +105,11 @@ pub(crate) fn gemm(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
 /// The blocked kernels' entry: `a` is made column-contiguous, then the widest kernel the CPU
 /// runs is called.
 fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
+    // Checked here too, not only in `gemm`: the SIMD kernel below reads without bounds checks.
+    assert!(
+        a.cols == b.rows && a.cols > 0 && c.len() >= a.rows * b.cols,
+        "gemm: shapes do not match"
+    );
     // The kernels load columns of `a` as vectors. A transposed view (the weights in the reverse
     // pass) is copied first: rows·cols values, against rows·cols·b.cols multiply-adds.
     let copy: Vec<f64>;
@@ -178,6 +193,11 @@ mod avx512 {
     /// and `c` must hold `a.rows · b.cols` values; the views' own bounds must hold.
     #[target_feature(enable = "avx512f,fma")]
     pub(super) unsafe fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
+        // Checked here too, not only in `gemm`: the SIMD kernel below reads without bounds checks.
+        assert!(
+            a.cols == b.rows && a.cols > 0 && c.len() >= a.rows * b.cols,
+            "gemm: shapes do not match"
+        );
         debug_assert!(a.row_stride == 1 && a.cols == b.rows && c.len() >= a.rows * b.cols);
         let (m, n) = (a.rows, b.cols);
         let add = out == Output::Add;
@@ -406,7 +426,7 @@ pub(crate) const FEW: usize = 4;
 /// A column-major `a` is summed column by column into `c` (`c[:, j] += b[k, j] · a[:, k]`);
 /// a row-major `a` (a transposed view) gives each entry as a dot product of a row with a column.
 /// Each output's sum runs in a fixed order, and no path uses fused multiply-adds, so this
-/// kernel gives the same bits on every machine (matrixmultiply's kernels are picked per CPU).
+/// kernel gives the same bits on every machine.
 fn gemm_few(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
     #[inline(always)]
     fn kernel(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
@@ -552,6 +572,9 @@ mod tests {
                                     .flat_map(|kk| (0..m).map(move |i| (i, kk)))
                                     .map(|(i, kk)| a.data[i * a.row_stride + kk * a.col_stride])
                                     .collect();
+                                let bits =
+                                    |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                                let case = format!("m={m} k={k} n={n} a_t={a_t} b_t={b_t} {out:?}");
                                 portable(&mut got_portable, &view(&a_copy, m, k), &b, out);
                                 #[cfg(target_arch = "x86_64")]
                                 if std::is_x86_feature_detected!("avx2")
@@ -562,11 +585,8 @@ mod tests {
                                     unsafe {
                                         portable_avx2(&mut got_avx2, &view(&a_copy, m, k), &b, out)
                                     };
-                                    assert_eq!(got_avx2, got_portable);
+                                    assert_eq!(bits(&got_avx2), bits(&got_portable), "avx2 {case}");
                                 }
-                                let bits =
-                                    |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-                                let case = format!("m={m} k={k} n={n} a_t={a_t} b_t={b_t} {out:?}");
                                 assert_eq!(bits(&got), bits(&expected), "{case}");
                                 assert_eq!(bits(&got_portable), bits(&expected), "portable {case}");
                             }

@@ -116,28 +116,29 @@ impl Mlp {
 
     /// θ_mlp's weight matrices as the reverse passes of a call on `n` samples read them.
     ///
-    /// The reverse passes multiply by `W_l`, and θ holds `W_l` in row order. For batches that
-    /// the blocked products take, θ_mlp is copied once per call with each `W_l` in column order,
-    /// since those products read their left operand by columns and would otherwise copy it for
-    /// every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under `perf record` of
-    /// `benchmarks/time_terms.py`). For a handful of samples the copy would cost more than the
-    /// products, and θ is read in place.
+    /// The reverse passes multiply by `W_l`, and θ holds `W_l` in row order. For calls with
+    /// chunks that the blocked products take, θ_mlp is copied once per call with each `W_l` in
+    /// column order, since those products read their left operand by columns and would
+    /// otherwise copy it for every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under
+    /// `perf record` of `benchmarks/time_terms.py`). A chunk of a handful of samples (a small
+    /// call, or the last chunk of a larger one) reads θ in place, as it did before the copy
+    /// existed, so that its products, and their bits, do not depend on the rest of the call.
     pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
-        if n <= FEW {
-            return ReverseWeights::InPlace(theta);
-        }
-        let mut out = vec![0.0; self.num_params];
-        for layer in &self.layers {
-            let (fi, fo) = (layer.fan_in, layer.fan_out);
-            let w = layer.weights(theta);
-            let w_rev = &mut out[layer.offset..layer.offset + fi * fo];
-            for (o, column) in w_rev.chunks_exact_mut(fi).enumerate() {
-                for (i, x) in column.iter_mut().enumerate() {
-                    *x = w[i * fo + o];
+        let copy = (n > FEW).then(|| {
+            let mut out = vec![0.0; self.num_params];
+            for layer in &self.layers {
+                let (fi, fo) = (layer.fan_in, layer.fan_out);
+                let w = layer.weights(theta);
+                let w_rev = &mut out[layer.offset..layer.offset + fi * fo];
+                for (o, column) in w_rev.chunks_exact_mut(fi).enumerate() {
+                    for (i, x) in column.iter_mut().enumerate() {
+                        *x = w[i * fo + o];
+                    }
                 }
             }
-        }
-        ReverseWeights::Copied(out)
+            out
+        });
+        ReverseWeights { theta, copy }
     }
 
     /// Reverse pass. `outs` comes from [`Mlp::forward`]; `adj_out` `(out, n)` holds ∂f/∂(output)
@@ -165,7 +166,7 @@ impl Mlp {
                 let mut prev = vec![0.0; fi * n];
                 gemm(
                     &mut prev,
-                    &theta_rev.w(layer),
+                    &theta_rev.w(layer, n),
                     &view(&adj, fo, n),
                     Output::Set,
                 );
@@ -279,9 +280,9 @@ impl Mlp {
                 // [Ġ_A | G_A] = W [Ġ | G], then Ġ_A += Ẇ G.
                 // Every entry is set by the first product.
                 let mut prev = Scratch::unset(fi * 2 * n);
-                let w = theta_rev.w(layer);
+                let w = theta_rev.w(layer, n);
                 gemm(&mut prev, &w, &view(&adj, fo, 2 * n), Output::Set);
-                let w_dot = v_rev.w(layer);
+                let w_dot = v_rev.w(layer, n);
                 gemm(
                     &mut prev[..fi * n],
                     &w_dot,
@@ -305,20 +306,24 @@ impl Mlp {
 
 /// The weight matrices `W_l` `(fan_in, fan_out)` for the reverse passes; see
 /// [`Mlp::reverse_weights`].
-pub enum ReverseWeights<'a> {
-    /// θ_mlp's layout with every `W_l` in column order.
-    Copied(Vec<f64>),
-    /// θ_mlp itself, `W_l` in row order.
-    InPlace(&'a [f64]),
+pub struct ReverseWeights<'a> {
+    /// θ_mlp, `W_l` in row order.
+    theta: &'a [f64],
+    /// θ_mlp's layout with every `W_l` in column order, for calls with chunks of more than
+    /// [`FEW`] samples.
+    copy: Option<Vec<f64>>,
 }
 
 impl ReverseWeights<'_> {
-    /// `W_l` of `layer`.
-    fn w(&self, layer: &Layer) -> View<'_> {
+    /// `W_l` of `layer`, for a chunk of `n` samples. The copy is read only where the blocked
+    /// products take the product with `W_l`: more than [`FEW`] samples, and an inner dimension
+    /// (`fan_out`) of more than [`FEW`]. Elsewhere θ's own transposed view sends the product to
+    /// the same kernel as before the copy existed, so its bits are unchanged.
+    fn w(&self, layer: &Layer, n: usize) -> View<'_> {
         let (fi, fo) = (layer.fan_in, layer.fan_out);
-        match self {
-            ReverseWeights::Copied(copy) => view(layer.weights(copy), fi, fo),
-            ReverseWeights::InPlace(theta) => view_t(layer.weights(theta), fo, fi),
+        match &self.copy {
+            Some(copy) if n > FEW && fo > FEW => view(layer.weights(copy), fi, fo),
+            _ => view_t(layer.weights(self.theta), fo, fi),
         }
     }
 }
@@ -341,15 +346,16 @@ impl Scratch {
     pub fn unset(len: usize) -> Self {
         let spare = SPARE.with(|list| {
             let mut list = list.borrow_mut();
-            // The shortest spare that is long enough, so that each size keeps its buffers.
+            // The smallest spare that is large enough, so that each size keeps its buffers.
             let best = (0..list.len())
-                .filter(|&i| list[i].len() >= len)
-                .min_by_key(|&i| list[i].len());
+                .filter(|&i| list[i].capacity() >= len)
+                .min_by_key(|&i| list[i].capacity());
             best.map(|i| list.swap_remove(i))
         });
         match spare {
             Some(mut values) => {
-                values.truncate(len);
+                // Within the capacity: no reallocation, and zeros only past the old length.
+                values.resize(len, 0.0);
                 Scratch(values)
             }
             None => Scratch(vec![0.0; len]),
@@ -409,5 +415,98 @@ fn add_bias(z: &mut [f64], bias: &[f64]) {
 fn add_row_sums(out: &mut [f64], m: &[f64], rows: usize, n: usize) {
     for col in m[..rows * n].chunks_exact(rows) {
         out.iter_mut().zip(col).for_each(|(o, v)| *o += v);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, seed: u64) -> Vec<f64> {
+        (0..len)
+            .map(|i| {
+                (((i as u64 + 1) * (seed * 2 + 1) * 2_654_435_761) % 2001) as f64 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The column-order copy holds `W_l` itself: the same entries as θ's transposed view.
+    #[test]
+    fn reverse_weights_copy_is_w_in_column_order() {
+        let mlp = Mlp::new(&[5, 7, 9, 2]).expect("valid sizes");
+        let theta = values(mlp.num_params(), 3);
+        let rev = mlp.reverse_weights(&theta, 100);
+        assert!(rev.copy.is_some());
+        for layer in &mlp.layers {
+            let (copied, in_place) = (rev.w(layer, 100), rev.w(layer, FEW));
+            if layer.fan_out > FEW {
+                assert_eq!(
+                    copied.row_stride, 1,
+                    "a chunk over FEW samples reads the copy"
+                );
+            }
+            assert_eq!(
+                in_place.col_stride, 1,
+                "a chunk of FEW samples reads θ in place"
+            );
+            for i in 0..layer.fan_in {
+                for o in 0..layer.fan_out {
+                    let at = |w: &View<'_>| w.data[i * w.row_stride + o * w.col_stride];
+                    assert_eq!(at(&copied), at(&in_place));
+                    assert_eq!(at(&copied), theta[layer.offset + i * layer.fan_out + o]);
+                }
+            }
+        }
+    }
+
+    /// Spare buffers full of NaN from earlier use change no result of the dual passes: every
+    /// buffer handed out by `Scratch::unset` is written before it is read.
+    #[test]
+    fn stale_spares_change_nothing() {
+        let mlp = Mlp::new(&[4, 9, 6, 3]).expect("valid sizes");
+        let d = mlp.num_params();
+        let (theta, v) = (values(d, 1), values(d, 2));
+        for n in [1, 2, 3, 5, 9, 40] {
+            let x = values(4 * n, 5);
+            let run = || {
+                let outs = mlp.dual_forward(&theta, &v, &x, n);
+                let mut adj = Scratch::zeros(2 * 3 * n);
+                adj.copy_from_slice(&values(2 * 3 * n, 7));
+                let (mut value, mut tangent) = (vec![0.0; d], vec![0.0; d]);
+                let mut sinks = [ValueSink {
+                    cols: 0..n,
+                    grad: &mut value,
+                }];
+                let (theta_rev, v_rev) =
+                    (mlp.reverse_weights(&theta, n), mlp.reverse_weights(&v, n));
+                mlp.dual_backward(
+                    &theta_rev,
+                    &v_rev,
+                    &x,
+                    n,
+                    &outs,
+                    adj,
+                    &mut sinks,
+                    &mut tangent,
+                );
+                let last: Vec<f64> = outs.last().expect("a layer").to_vec();
+                (last, value, tangent)
+            };
+            let fresh = run();
+            // Fill this thread's list of spares with NaN buffers of every size.
+            let stale: Vec<Scratch> = (0..SPARES)
+                .map(|i| {
+                    let mut buffer = Scratch::unset(16 * (i + 1) * n);
+                    buffer.fill(f64::NAN);
+                    buffer
+                })
+                .collect();
+            drop(stale);
+            let again = run();
+            let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fresh.0), bits(&again.0), "n = {n}: output");
+            assert_eq!(bits(&fresh.1), bits(&again.1), "n = {n}: value gradient");
+            assert_eq!(bits(&fresh.2), bits(&again.2), "n = {n}: tangent");
+        }
     }
 }
