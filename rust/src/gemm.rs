@@ -8,11 +8,10 @@
 //!
 //! The blocked kernels compute every entry of `a · b` as one sum over the inner index in
 //! increasing order, with fused multiply-adds from zero, and then store it or add it to `c`.
-//! The AVX-512 kernel and the portable one (which the compiler vectorizes, with AVX2 where the
-//! CPU has it) make that same sequence of roundings, so a product has the same bits whichever
-//! of them runs. [`gemv`] and [`gemm_few`] round differently (one fuses only where the CPU has
-//! FMA, the other never fuses), so a product's bits depend on its shape, never on the thread
-//! count. On an x86 CPU without FMA (before Haswell, or an emulator that does not offer it)
+//! The AVX-512 kernel, the AVX2 one and the portable one (plain Rust, for other CPUs) make that
+//! same sequence of roundings, so a product has the same bits whichever of them runs. [`gemv`]
+//! and [`gemm_few`] round differently (one fuses only where the CPU has FMA, the other never
+//! fuses), so a product's bits depend on its shape, never on the thread count. On an x86 CPU without FMA (before Haswell, or an emulator that does not offer it)
 //! every `mul_add` of the portable kernel is a call into the C library's software `fma`: the
 //! same bits, many times more slowly.
 //!
@@ -131,15 +130,15 @@ fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
     }
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-        unsafe { portable_avx2(c, &a, b, out) };
+        // SAFETY: the CPU supports AVX2 and FMA, checked just above; the shapes as above.
+        unsafe { avx2::blocked(c, &a, b, out) };
         return;
     }
     portable(c, &a, b, out);
 }
 
-/// The portable kernel compiled for AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
+/// The portable kernel compiled for AVX2 and FMA (the unit tests compare it with the others).
+#[cfg(all(test, target_arch = "x86_64"))]
 #[target_feature(enable = "avx2,fma")]
 fn portable_avx2(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
     portable(c, a, b, out);
@@ -172,6 +171,143 @@ fn portable(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
             Output::Add => cj.iter_mut().zip(&acc).for_each(|(x, s)| *x += s),
         }
         j0 += nr;
+    }
+}
+
+/// The AVX2 kernel, for CPUs with AVX2 and FMA but not AVX-512: the AVX-512 kernel's plan with
+/// vectors of 4 and 16 registers, so tiles of up to 8 rows by 6 columns, or 4 rows by 12. Rows
+/// past the end of a tile are masked off in the last vector of the tile only (AVX2's masked
+/// loads cost more than plain ones). On this project's AVX-512 machine, with the AVX-512 path
+/// switched off by hand, `benchmarks/time_terms.py walker2d 5000` took 8.9–9.4 ms with this
+/// kernel against 6.8–7.5 ms with the AVX-512 one, alternated; the portable kernel compiled
+/// for AVX2, which this replaces, took 22.7 ms against 5.5 ms.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Output, View};
+    use std::arch::x86_64::*;
+
+    /// Lanes per vector.
+    const L: usize = 4;
+
+    /// `c = a · b` or `c += a · b` for an `a` with contiguous columns (`row_stride == 1`).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA; the shapes as for `super::avx512::blocked`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
+        debug_assert!(a.row_stride == 1 && a.cols == b.rows && c.len() >= a.rows * b.cols);
+        let (m, n) = (a.rows, b.cols);
+        let add = out == Output::Add;
+        let c = c.as_mut_ptr();
+        let mut r0 = 0;
+        while r0 < m {
+            let rows = (m - r0).min(2 * L);
+            if rows == 2 * L {
+                let mask = lane_mask(L);
+                let mut j0 = tiles::<2, 6, false>(c, m, r0, 0, n, mask, a, b, add);
+                j0 = tiles::<2, 2, false>(c, m, r0, j0, n, mask, a, b, add);
+                tiles::<2, 1, false>(c, m, r0, j0, n, mask, a, b, add);
+            } else if rows > L {
+                let mask = lane_mask(rows - L);
+                let mut j0 = tiles::<2, 6, true>(c, m, r0, 0, n, mask, a, b, add);
+                j0 = tiles::<2, 2, true>(c, m, r0, j0, n, mask, a, b, add);
+                tiles::<2, 1, true>(c, m, r0, j0, n, mask, a, b, add);
+            } else {
+                let mask = lane_mask(rows);
+                let mut j0 = tiles::<1, 12, true>(c, m, r0, 0, n, mask, a, b, add);
+                j0 = tiles::<1, 4, true>(c, m, r0, j0, n, mask, a, b, add);
+                tiles::<1, 1, true>(c, m, r0, j0, n, mask, a, b, add);
+            }
+            r0 += rows;
+        }
+    }
+
+    /// The mask of the first `lanes` lanes (1 ≤ lanes ≤ 4): all bits set in each lane kept.
+    #[target_feature(enable = "avx2,fma")]
+    fn lane_mask(lanes: usize) -> __m256i {
+        let lane = |i: usize| if i < lanes { -1i64 } else { 0 };
+        _mm256_setr_epi64x(lane(0), lane(1), lane(2), lane(3))
+    }
+
+    /// Tiles of V vectors by NR columns of `c`, from column `j0` as far as whole tiles fit;
+    /// returns the first column left. With `MASKED`, the last vector's rows follow `last_mask`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tiles<const V: usize, const NR: usize, const MASKED: bool>(
+        c: *mut f64,
+        ldc: usize,
+        r0: usize,
+        mut j0: usize,
+        n: usize,
+        last_mask: __m256i,
+        a: &View<'_>,
+        b: &View<'_>,
+        add: bool,
+    ) -> usize {
+        while j0 + NR <= n {
+            tile::<V, NR, MASKED>(c, ldc, r0, j0, last_mask, a, b, add);
+            j0 += NR;
+        }
+        j0
+    }
+
+    /// One tile: rows `r0..` (V vectors), columns `j0..j0+NR`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const V: usize, const NR: usize, const MASKED: bool>(
+        c: *mut f64,
+        ldc: usize,
+        r0: usize,
+        j0: usize,
+        last_mask: __m256i,
+        a: &View<'_>,
+        b: &View<'_>,
+        add: bool,
+    ) {
+        let masked = |v: usize| MASKED && v + 1 == V;
+        let load = |p: *const f64, v: usize| {
+            if masked(v) {
+                // Masked-off lanes are not read, so a tile may end past the matrix.
+                _mm256_maskload_pd(p, last_mask)
+            } else {
+                _mm256_loadu_pd(p)
+            }
+        };
+        let mut acc = [[_mm256_setzero_pd(); V]; NR];
+        let a_rows = a.data.as_ptr().add(r0);
+        let b_cols = b.data.as_ptr().add(j0 * b.col_stride);
+        for k in 0..a.cols {
+            let a_col = a_rows.add(k * a.col_stride);
+            let mut a_k = [_mm256_setzero_pd(); V];
+            for (v, x) in a_k.iter_mut().enumerate() {
+                *x = load(a_col.add(v * L), v);
+            }
+            let b_k = b_cols.add(k * b.row_stride);
+            for (j, sums) in acc.iter_mut().enumerate() {
+                let b_kj = _mm256_set1_pd(*b_k.add(j * b.col_stride));
+                for (s, x) in sums.iter_mut().zip(&a_k) {
+                    *s = _mm256_fmadd_pd(*x, b_kj, *s);
+                }
+            }
+        }
+        for (j, sums) in acc.iter().enumerate() {
+            let c_col = c.add((j0 + j) * ldc + r0);
+            for (v, s) in sums.iter().enumerate() {
+                let p = c_col.add(v * L);
+                let x = if add {
+                    _mm256_add_pd(load(p, v), *s)
+                } else {
+                    *s
+                };
+                if masked(v) {
+                    _mm256_maskstore_pd(p, last_mask, x);
+                } else {
+                    _mm256_storeu_pd(p, x);
+                }
+            }
+        }
     }
 }
 
@@ -562,7 +698,8 @@ mod tests {
                                 } else {
                                     view(&b_data, k, n)
                                 };
-                                let start = values(m * n, seed + 2000);
+                                // 16 values past the output, which no kernel may touch.
+                                let start = values(m * n + 16, seed + 2000);
                                 let mut expected = start.clone();
                                 reference(&mut expected, &a, &b, out);
                                 let mut got = start.clone();
@@ -580,12 +717,15 @@ mod tests {
                                 if std::is_x86_feature_detected!("avx2")
                                     && std::is_x86_feature_detected!("fma")
                                 {
+                                    let a_c = view(&a_copy, m, k);
                                     let mut got_avx2 = start.clone();
                                     // SAFETY: the CPU supports AVX2 and FMA, checked above.
-                                    unsafe {
-                                        portable_avx2(&mut got_avx2, &view(&a_copy, m, k), &b, out)
-                                    };
-                                    assert_eq!(bits(&got_avx2), bits(&got_portable), "avx2 {case}");
+                                    unsafe { avx2::blocked(&mut got_avx2, &a_c, &b, out) };
+                                    assert_eq!(bits(&got_avx2), bits(&expected), "avx2 {case}");
+                                    let mut got_pavx2 = start.clone();
+                                    // SAFETY: as above.
+                                    unsafe { portable_avx2(&mut got_pavx2, &a_c, &b, out) };
+                                    assert_eq!(bits(&got_pavx2), bits(&expected), "p-avx2 {case}");
                                 }
                                 assert_eq!(bits(&got), bits(&expected), "{case}");
                                 assert_eq!(bits(&got_portable), bits(&expected), "portable {case}");
