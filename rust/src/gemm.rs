@@ -8,12 +8,12 @@
 //!
 //! The blocked kernels compute every entry of `a · b` as one sum over the inner index in
 //! increasing order, with fused multiply-adds from zero, and then store it or add it to `c`.
-//! The AVX-512 kernel, the AVX2 one and the portable one (plain Rust, for other CPUs) make that
-//! same sequence of roundings, so a product has the same bits whichever of them runs. [`gemv`]
-//! and [`gemm_few`] round differently (one fuses only where the CPU has FMA, the other never
-//! fuses), so a product's bits depend on its shape, never on the thread count. On an x86 CPU without FMA (before Haswell, or an emulator that does not offer it)
-//! every `mul_add` of the portable kernel is a call into the C library's software `fma`: the
-//! same bits, many times more slowly.
+//! The AVX-512 kernel and the AVX2 one make that same sequence of roundings, so on every x86-64
+//! CPU with FMA a product has the same bits whichever of them runs. Other CPUs (aarch64, or
+//! x86-64 without FMA) run matrixmultiply's kernels instead, see [`fallback`]: their results
+//! agree within rounding, not bit for bit. [`gemv`] and [`gemm_few`] round differently again
+//! (one fuses only where the CPU has FMA, the other never fuses), so a product's bits depend
+//! on its shape and the CPU, never on the thread count.
 //!
 //! Why not a packing GEMM (matrixmultiply, which hapg used before): the products here are
 //! small (a chunk of 128 samples against a layer of at most a few hundred units), and packing
@@ -134,43 +134,36 @@ fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
         unsafe { avx2::blocked(c, &a, b, out) };
         return;
     }
-    portable(c, &a, b, out);
+    fallback(c, &a, b, out);
 }
 
-/// The portable kernel compiled for AVX2 and FMA (the unit tests compare it with the others).
-#[cfg(all(test, target_arch = "x86_64"))]
-#[target_feature(enable = "avx2,fma")]
-fn portable_avx2(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
-    portable(c, a, b, out);
-}
-
-/// The blocked product in plain Rust: columns of `c` four at a time, each kept in a buffer of
-/// partial sums while the columns of `a` stream past once.
-#[inline(always)]
-fn portable(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
-    /// Columns of `c` per pass over `a`.
-    const NR: usize = 4;
-    let m = a.rows;
-    let mut acc = vec![0.0; NR * m];
-    let mut j0 = 0;
-    while j0 < b.cols {
-        let nr = NR.min(b.cols - j0);
-        acc[..nr * m].fill(0.0);
-        for k in 0..a.cols {
-            let col = &a.data[k * a.col_stride..k * a.col_stride + m];
-            for (j, sums) in acc.chunks_exact_mut(m).take(nr).enumerate() {
-                let bkj = b.data[k * b.row_stride + (j0 + j) * b.col_stride];
-                for (s, x) in sums.iter_mut().zip(col) {
-                    *s = x.mul_add(bkj, *s);
-                }
-            }
-        }
-        let cj = &mut c[j0 * m..(j0 + nr) * m];
-        match out {
-            Output::Set => cj.copy_from_slice(&acc[..nr * m]),
-            Output::Add => cj.iter_mut().zip(&acc).for_each(|(x, s)| *x += s),
-        }
-        j0 += nr;
+/// The product on other CPUs (NEON on aarch64, and x86-64 without FMA): matrixmultiply's
+/// packing GEMM, which hapg used everywhere before its own kernels. It picks its own SIMD
+/// kernel, so its roundings, while within the usual error bound, are not those of the kernels
+/// above. Compiled everywhere so that the unit tests check it on this machine too.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn fallback(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
+    let beta = if out == Output::Add { 1.0 } else { 0.0 };
+    // SAFETY: `blocked` checked the shapes and `c`'s length; `view`/`view_t` keep every index
+    // (rows − 1)·row_stride + (cols − 1)·col_stride inside its slice; `c` is borrowed mutably,
+    // so it does not alias `a` or `b`.
+    unsafe {
+        matrixmultiply::dgemm(
+            a.rows,
+            a.cols,
+            b.cols,
+            1.0,
+            a.data.as_ptr(),
+            a.row_stride as isize,
+            a.col_stride as isize,
+            b.data.as_ptr(),
+            b.row_stride as isize,
+            b.col_stride as isize,
+            beta,
+            c.as_mut_ptr(),
+            1,
+            a.rows as isize,
+        );
     }
 }
 
@@ -179,8 +172,8 @@ fn portable(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
 /// past the end of a tile are masked off in the last vector of the tile only (AVX2's masked
 /// loads cost more than plain ones). On this project's AVX-512 machine, with the AVX-512 path
 /// switched off by hand, `benchmarks/time_terms.py walker2d 5000` took 8.9–9.4 ms with this
-/// kernel against 6.8–7.5 ms with the AVX-512 one, alternated; the portable kernel compiled
-/// for AVX2, which this replaces, took 22.7 ms against 5.5 ms.
+/// kernel against 6.8–7.5 ms with the AVX-512 one, alternated; a plain-Rust kernel compiled
+/// for AVX2, which this replaced, took 22.7 ms against 5.5 ms.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Output, View};
@@ -675,7 +668,9 @@ mod tests {
     }
 
     /// Every shape class of the kernels: full and masked 16-row tiles, 8-row tiles, column
-    /// remainders of every size, transposed operands, and both outputs.
+    /// remainders of every size, transposed operands, and both outputs. The AVX-512 and AVX2
+    /// kernels must give the reference's bits; matrixmultiply, the other CPUs' kernel, must be
+    /// within the rounding bound; none may write past its output.
     #[test]
     fn blocked_kernels_follow_the_reference_bit_for_bit() {
         let mut seed = 1;
@@ -704,31 +699,57 @@ mod tests {
                                 reference(&mut expected, &a, &b, out);
                                 let mut got = start.clone();
                                 blocked(&mut got, &a, &b, out);
-                                let mut got_portable = start.clone();
-                                let a_copy: Vec<f64> = (0..k)
-                                    .flat_map(|kk| (0..m).map(move |i| (i, kk)))
-                                    .map(|(i, kk)| a.data[i * a.row_stride + kk * a.col_stride])
-                                    .collect();
                                 let bits =
                                     |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
                                 let case = format!("m={m} k={k} n={n} a_t={a_t} b_t={b_t} {out:?}");
-                                portable(&mut got_portable, &view(&a_copy, m, k), &b, out);
+                                assert_eq!(bits(&got), bits(&expected), "{case}");
                                 #[cfg(target_arch = "x86_64")]
                                 if std::is_x86_feature_detected!("avx2")
                                     && std::is_x86_feature_detected!("fma")
                                 {
-                                    let a_c = view(&a_copy, m, k);
+                                    let a_copy: Vec<f64> = (0..k)
+                                        .flat_map(|kk| (0..m).map(move |i| (i, kk)))
+                                        .map(|(i, kk)| a.data[i * a.row_stride + kk * a.col_stride])
+                                        .collect();
                                     let mut got_avx2 = start.clone();
                                     // SAFETY: the CPU supports AVX2 and FMA, checked above.
-                                    unsafe { avx2::blocked(&mut got_avx2, &a_c, &b, out) };
+                                    unsafe {
+                                        avx2::blocked(&mut got_avx2, &view(&a_copy, m, k), &b, out)
+                                    };
                                     assert_eq!(bits(&got_avx2), bits(&expected), "avx2 {case}");
-                                    let mut got_pavx2 = start.clone();
-                                    // SAFETY: as above.
-                                    unsafe { portable_avx2(&mut got_pavx2, &a_c, &b, out) };
-                                    assert_eq!(bits(&got_pavx2), bits(&expected), "p-avx2 {case}");
                                 }
-                                assert_eq!(bits(&got), bits(&expected), "{case}");
-                                assert_eq!(bits(&got_portable), bits(&expected), "portable {case}");
+                                // matrixmultiply rounds in its own order: within the bound
+                                // |fl(s) − s| ≤ γ_{k+1} (|c| + Σ_k |a_ik b_kj|) for each of the
+                                // two results, γ_j = j·u / (1 − j·u), u = 2⁻⁵³ (Higham, §3.1).
+                                let mut got_fallback = start.clone();
+                                fallback(&mut got_fallback, &a, &b, out);
+                                let u = f64::EPSILON / 2.0;
+                                let gamma = (k + 1) as f64 * u / (1.0 - (k + 1) as f64 * u);
+                                for j in 0..n {
+                                    for i in 0..m {
+                                        let mut scale = if out == Output::Add {
+                                            start[j * m + i].abs()
+                                        } else {
+                                            0.0
+                                        };
+                                        for kk in 0..k {
+                                            let aik = a.data[i * a.row_stride + kk * a.col_stride];
+                                            let bkj = b.data[kk * b.row_stride + j * b.col_stride];
+                                            scale += (aik * bkj).abs();
+                                        }
+                                        let gap =
+                                            (got_fallback[j * m + i] - expected[j * m + i]).abs();
+                                        assert!(
+                                            gap <= 2.0 * gamma * scale,
+                                            "fallback {case}: {gap:e}"
+                                        );
+                                    }
+                                }
+                                assert_eq!(
+                                    bits(&got_fallback[m * n..]),
+                                    bits(&start[m * n..]),
+                                    "fallback wrote past its output: {case}"
+                                );
                             }
                         }
                     }
