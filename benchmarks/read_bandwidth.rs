@@ -36,7 +36,7 @@ fn read_all(x: &[f64]) {
     kernel(x)
 }
 
-/// Least time of one pass over `bytes` of data, over repeats of about 0.2 s each.
+/// Least time of one pass over `bytes` of data, over 7 repeats that each read about 400 MB.
 fn least_pass_time(bytes: usize) -> f64 {
     // Whole blocks of 128 values; the time is scaled up to `bytes` for the part left out.
     let x: Vec<f64> = (0..bytes / 8 / 128 * 128)

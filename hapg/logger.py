@@ -88,8 +88,8 @@ class Logger:
         w = tensorboardX.SummaryWriter(tempfile.mkdtemp()); print(timeit.timeit(lambda:
         w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a dozen keys cost more than
         a millisecond per iteration, and the training loop calls this while the sampler waits
-        for its last worker, when a core is idle. With fewer than two workers that moment never comes, and each dump
-        writes the iteration before it. :meth:`close` writes what is left.
+        for its last worker, when a core is idle. With fewer than two workers that moment never
+        comes, and each dump writes the iteration before it. :meth:`close` writes what is left.
         """
         if self._tensorboard is None:
             return

@@ -18,8 +18,8 @@
 //! Why not a packing GEMM (matrixmultiply, which hapg used before): the products here are
 //! small (a chunk of 128 samples against a layer of at most a few hundred units), and packing
 //! both operands before each one cost about a third as much as the multiply-adds themselves
-//! (`perf record python benchmarks/time_terms.py walker2d 5000 4`: 20 % of the time in
-//! packing, 45 % in the kernel). The blocked kernels read the operands where they are instead.
+//! (`perf record python benchmarks/time_terms.py walker2d 5000 4` on the core before commit
+//! 34855df: 20 % of the time in packing, 45 % in the kernel). The blocked kernels read the operands where they are instead.
 
 /// A read-only column-major matrix in a slice, with any strides (a transposed view has row
 /// stride > 1 and column stride 1).
@@ -170,10 +170,14 @@ fn fallback(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
 /// The AVX2 kernel, for CPUs with AVX2 and FMA but not AVX-512: the AVX-512 kernel's plan with
 /// vectors of 4 and 16 registers, so tiles of up to 8 rows by 6 columns, or 4 rows by 12. Rows
 /// past the end of a tile are masked off in the last vector of the tile only (AVX2's masked
-/// loads cost more than plain ones). On this project's AVX-512 machine, with the AVX-512 path
-/// switched off by hand, `benchmarks/time_terms.py walker2d 5000` took 8.9–9.4 ms with this
-/// kernel against 6.8–7.5 ms with the AVX-512 one, alternated; a plain-Rust kernel compiled
-/// for AVX2, which this replaced, took 22.7 ms against 5.5 ms.
+/// loads cost more than plain ones). On this project's AVX-512 machine, with the AVX-512 branch
+/// of `blocked` commented out, `python benchmarks/time_terms.py walker2d 5000` took 8.9–9.4 ms
+/// with this kernel against 6.8–7.5 ms with the AVX-512 one, alternated; a plain-Rust kernel
+/// compiled for AVX2, which this replaced, took 22.7 ms against 5.5 ms.
+///
+/// The module mirrors `avx512` line for line (only the intrinsics, the mask type and the tile
+/// sizes differ), so that a change to one carries over to the other; the unit test holds both
+/// to the same definition, bit for bit.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Output, View};

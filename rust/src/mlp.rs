@@ -120,9 +120,10 @@ impl Mlp {
     /// chunks that the blocked products take, θ_mlp is copied once per call with each `W_l` in
     /// column order, since those products read their left operand by columns and would
     /// otherwise copy it for every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under
-    /// `perf record` of `benchmarks/time_terms.py`). A chunk of a handful of samples (a small
-    /// call, or the last chunk of a larger one) reads θ in place, as it did before the copy
-    /// existed, so that its products, and their bits, do not depend on the rest of the call.
+    /// `perf record` of `benchmarks/time_terms.py`, before the copy existed). A chunk of a
+    /// handful of samples (a small call, or the last chunk of a larger one) reads θ in place,
+    /// as it did before the copy existed, so that its products, and their bits, do not depend
+    /// on the rest of the call.
     pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
         let copy = (n > FEW).then(|| {
             let mut out = vec![0.0; self.num_params];
@@ -330,8 +331,8 @@ impl ReverseWeights<'_> {
 
 /// A chunk's buffer from a per-thread list of spares, so that the chunks of a batched call
 /// reuse the same few buffers instead of each asking for zeroed memory: zeroing them was 5 % of
-/// a Walker2d-net `hapg_terms` under `perf record` of `benchmarks/time_terms.py`. A dropped
-/// buffer goes back to its thread's list.
+/// a Walker2d-net `hapg_terms` under `perf record` of `benchmarks/time_terms.py`, before the
+/// list existed. A dropped buffer goes back to its thread's list.
 pub struct Scratch(Vec<f64>);
 
 /// Spares kept per thread; a dual pass holds about two per layer at once.
