@@ -23,6 +23,12 @@ excluded; the whole ``learn`` call is shown beside it). It splits into:
   workers' own loop (the policy's draw, buffer writes), θ out and the batch back, wake-ups.
 * update: the main process between sample calls (estimator, baseline, step, logging,
   checkpoints), while the workers wait.
+
+The same run is also measured along its critical path: 1 − (env time of each sample call's
+slowest worker, the one the call waited for) / wall time. That is the share of the wall time
+in which the run was not waiting for an env step. The tail is not in it: while one worker
+waits, the run is waiting for the other's env steps, which a faster sampler could not remove
+(see the README's Sampling speed section).
 """
 
 from __future__ import annotations
@@ -50,6 +56,9 @@ def measure(algo_name: str, env: str, total_steps: int | None, workers: int) -> 
         t = algo.timings
     steady_wall = marks[-1][0] - marks[0][0]
     env_seconds = sum(m[1] for m in marks[1:])
+    # The first iteration's slowest worker is taken to have spent the workers' mean env time:
+    # one call of hundreds, and the two differ by the tail's small part of it.
+    critical_env = t["critical_env_seconds"] - marks[0][1]
     sample_seconds = sum(m[2] for m in marks[1:])
     # The tail is only summed over the whole call; the first iteration's share of it is left
     # in proportion to its iterations.
@@ -64,6 +73,9 @@ def measure(algo_name: str, env: str, total_steps: int | None, workers: int) -> 
         "  tail": tail / steady_wall,
         "  rest of sampling": (sample_seconds - env_seconds - tail) / steady_wall,
         "  update": (steady_wall - sample_seconds) / steady_wall,
+        "critical path: whole learn call, share outside": 1
+        - t["critical_env_seconds"] / t["wall_seconds"],
+        "critical path: steady share outside": 1 - critical_env / steady_wall,
         "final batch ep_len_mean": float(algo.last_log.get("rollout/ep_len_mean", float("nan"))),
     }
 
@@ -101,7 +113,12 @@ def main() -> None:
     print("\ntarget (issue 3): < 10 % of a training run's wall time outside env stepping")
     for name in names:
         share = results[name]["steady share outside"]
-        print(f"- {name}: {100 * share:.1f} % {'PASS' if share < 0.10 else 'FAIL'}")
+        critical = results[name]["critical path: steady share outside"]
+        print(
+            f"- {name}: {100 * share:.1f} % {'PASS' if share < 0.10 else 'FAIL'} "
+            f"(workers' mean); {100 * critical:.1f} % {'PASS' if critical < 0.10 else 'FAIL'} "
+            "(critical path)"
+        )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ __all__ = [
     "GaussianMLP",
     "__version__",
     "num_threads",
+    "set_caller_only",
     "set_num_threads",
 ]
 
@@ -21,6 +22,7 @@ _F64 = NDArray[np.float64]
 
 def set_num_threads(threads: int) -> None: ...
 def num_threads() -> int: ...
+def set_caller_only(on: bool) -> None: ...
 
 @final
 class GaussianMLP:

@@ -6,6 +6,9 @@ Both algorithms call these, and the exactness tests call the same functions.
 * :func:`hapg_correction`: eq. (15), the mean over trajectories τ_j, each sampled at
   θ(a_j) = θ_{t−1} + a_j v, of Δ(θ(a_j); τ_j, v) = (∇log p(τ_j)·v) g(θ(a_j); τ_j) + ∇²Φ v.
   Its expectation over a_j ~ U[0, 1] and τ_j is ∇J(θ_t) − ∇J(θ_{t−1}) (eq. 13).
+
+Each also comes as a sum over the batch's trajectories (:func:`gradient_sum`,
+:func:`correction_sum`), so that a batch's parts can be summed one by one and divided once.
 """
 
 from __future__ import annotations
@@ -19,11 +22,16 @@ from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
 Policy = GaussianMLPPolicy | CategoricalMLPPolicy
 
 
+def gradient_sum(policy: Policy, batch: Batch, weights: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Σ_τ Σ_{h∈τ} Ψ_h ∇ℓ_h at the policy's current θ; ``weights`` is Ψ."""
+    return policy.grad(batch.obs, batch.actions, weights)
+
+
 def policy_gradient(
     policy: Policy, batch: Batch, weights: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """(1/n) Σ_τ Σ_{h∈τ} Ψ_h ∇ℓ_h at the policy's current θ, eq. (6); ``weights`` is Ψ."""
-    return policy.grad(batch.obs, batch.actions, weights) / batch.n_trajectories
+    return gradient_sum(policy, batch, weights) / batch.n_trajectories
 
 
 def half_gradient_sums(
@@ -39,6 +47,21 @@ def half_gradient_sums(
     return sum_a, sum_b, n_a, batch.n_trajectories - n_a
 
 
+def correction_sum(
+    policy: Policy,
+    batch: Batch,
+    weights: NDArray[np.float64],
+    theta_prev: NDArray[np.float64],
+    direction: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Σ_j Δ(θ_prev + a_j v; τ_j, v), with v = ``direction`` (see :func:`hapg_correction`)."""
+    if batch.alphas is None:
+        raise ValueError("batch: the HAPG correction needs each trajectory's alpha")
+    return policy.hapg_correction(
+        batch.obs, batch.actions, weights, batch.lengths, theta_prev, direction, batch.alphas
+    )
+
+
 def hapg_correction(
     policy: Policy,
     batch: Batch,
@@ -52,9 +75,5 @@ def hapg_correction(
     (``batch.alphas[j]``), so each (a_j, τ_j) is one of the paper's tuples. The policy's own θ
     is not used.
     """
-    if batch.alphas is None:
-        raise ValueError("batch: the HAPG correction needs each trajectory's alpha")
-    total = policy.hapg_correction(
-        batch.obs, batch.actions, weights, batch.lengths, theta_prev, direction, batch.alphas
-    )
+    total = correction_sum(policy, batch, weights, theta_prev, direction)
     return total / batch.n_trajectories

@@ -249,6 +249,9 @@ class Sampler:
         # for the slowest (max − mean of their rollout times): each finishes the trajectory in
         # flight when its share is reached, so shares end unevenly.
         self.tail_seconds = 0.0
+        # The env time of each call's slowest worker, whose steps the call waited for: the
+        # part of sample()'s wall time that the run spent stepping an env on its critical path.
+        self.critical_env_seconds = 0.0
         self._policy = policy
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
@@ -295,8 +298,39 @@ class Sampler:
 
         ``while_waiting`` is called once, as soon as one worker has returned while another
         still runs the last trajectory of its share. A core is idle then, and the caller can
-        use it for work that does not need this batch (the algorithms fit the baseline on the
-        previous batch). Without workers, or if all return at once, it is not called.
+        use it for work that does not need this batch. Without workers, or if all return at
+        once, it is not called.
+        """
+        called = False
+
+        def first_early_part(index: int, part: Batch) -> None:
+            nonlocal called
+            if while_waiting is not None and not called:
+                called = True
+                while_waiting()
+
+        parts = self.sample_parts(
+            n_probes, theta, direction, stream=stream, on_early_part=first_early_part
+        )
+        return Batch.concatenate(parts)
+
+    def sample_parts(
+        self,
+        n_probes: int,
+        theta: NDArray[np.float64],
+        direction: NDArray[np.float64] | None = None,
+        *,
+        stream: int = 0,
+        on_early_part: Callable[[int, Batch], None] | None = None,
+    ) -> list[Batch]:
+        """:meth:`sample`'s batch as the workers' parts, in worker order (one part without
+        workers); :meth:`sample` returns their concatenation.
+
+        ``on_early_part(i, part)`` is called for each part (``i`` its place in the returned
+        list) that comes back while another worker still runs the last trajectory of its
+        share, in the order they come back. A core is idle then, and the caller can start on
+        that part (the algorithms weigh and sum it there). Parts that come back last are not
+        passed to it.
         """
         if n_probes < 1:
             raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
@@ -318,34 +352,39 @@ class Sampler:
             active = [w for w, share in enumerate(shares) if share > 0]
             for w in active:
                 self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
-            results = self._collect(active, while_waiting)
+            results = self._collect(active, on_early_part)
         self.calls[stream] = call + 1
         self.last_stats = [stats for _, stats in results]
         self.sample_seconds += time.perf_counter() - started
         self.env_seconds += sum(s.env_seconds for s in self.last_stats) / len(shares)
         totals = [s.total_seconds for s in self.last_stats]
         self.tail_seconds += max(totals) - sum(totals) / len(shares)
-        return Batch.concatenate([batch for batch, _ in results])
+        slowest = max(self.last_stats, key=lambda s: s.total_seconds)
+        self.critical_env_seconds += slowest.env_seconds
+        return [batch for batch, _ in results]
 
     def _collect(
-        self, active: list[int], while_waiting: Callable[[], None] | None
+        self, active: list[int], on_early_part: Callable[[int, Batch], None] | None
     ) -> list[tuple[Batch, RolloutStats]]:
-        """The results of workers ``active``, in worker order, whatever order they come in,
-        calling ``while_waiting`` once when some have come in and others have not."""
+        """The results of workers ``active``, in that order, whatever order they come in,
+        passing each that comes in while others are out to ``on_early_part``."""
         results: dict[int, tuple[Batch, RolloutStats]] = {}
-        pending = {self._conns[w]: w for w in active}
+        pending = {self._conns[w]: i for i, w in enumerate(active)}
         while pending:
+            arrived = []
             for ready in wait(list(pending)):
                 conn: Connection = ready  # type: ignore[assignment]
-                results[pending.pop(conn)] = self._receive(conn)
-            if while_waiting is not None and pending:
+                i = pending.pop(conn)
+                results[i] = self._receive(conn)
+                arrived.append(i)
+            if on_early_part is not None and pending:
                 try:
-                    while_waiting()
+                    for i in arrived:
+                        on_early_part(i, results[i][0])
                 except BaseException:
                     self.close()  # results still in flight would reach the next call
                     raise
-                while_waiting = None
-        return [results[w] for w in active]
+        return [results[i] for i in range(len(active))]
 
     def close(self) -> None:
         """Stop the workers (idempotent)."""

@@ -60,7 +60,13 @@ from numpy.typing import NDArray
 from hapg import CategoricalMLPPolicy
 from hapg.baselines import LinearFeatureBaseline
 from hapg.batch import Batch
-from hapg.estimators import Policy, hapg_correction, policy_gradient
+from hapg.estimators import (
+    Policy,
+    correction_sum,
+    gradient_sum,
+    hapg_correction,
+    policy_gradient,
+)
 from hapg.returns import PsiKind, discounted_returns
 
 ROUNDING = 1e-11
@@ -300,6 +306,30 @@ def check_decomposition(case: Case, correction: Correction, count: int = 5) -> f
     return excess(got, truth, rounding(truth, magnitude))
 
 
+def check_parts(case: Case, count: int = 5) -> float:
+    """A batch's correction_sum and gradient_sum are the sums of its parts' (ROUNDING: the
+    same numbers summed in another order), as the algorithms add a batch's parts."""
+    rng = np.random.default_rng(len(case.paths))
+    picks = rng.integers(0, len(case.paths), size=count)
+    alphas = np.linspace(0.05, 0.95, count)
+    tuples = [case.with_alpha(int(j), float(a)) for j, a in zip(picks, alphas, strict=True)]
+    cut = int(rng.integers(1, count))
+    parts = [Batch.concatenate(tuples[:cut]), Batch.concatenate(tuples[cut:])]
+    batch = Batch.concatenate(parts)
+    case.policy.set_params(case.theta)
+    worst = 0.0
+    for estimator in (
+        lambda b: correction_sum(case.policy, b, case.weights(b), case.theta, case.v),
+        lambda b: gradient_sum(case.policy, b, case.weights(b)),
+    ):
+        singles = [estimator(b) for b in tuples]
+        truth, magnitude = expectation(np.ones(count), singles)
+        worst = max(worst, excess(estimator(batch), truth, rounding(truth, magnitude)))
+        got = estimator(parts[0]) + estimator(parts[1])
+        worst = max(worst, excess(got, truth, rounding(truth, magnitude)))
+    return worst
+
+
 # -- The checks on the real estimators, over Hypothesis' MDPs. --------------------------------
 
 
@@ -364,6 +394,13 @@ def test_batch_is_the_mean_of_its_tuples(case: Case) -> None:
     """hapg_correction on five trajectories with five different a's equals the mean of the
     five single-trajectory calls (ROUNDING): each tuple is weighed at its own θ(a_j)."""
     assert check_decomposition(case, hapg_correction) <= 1.0
+
+
+@given(cases())
+def test_batch_sums_are_the_sums_of_its_parts(case: Case) -> None:
+    """Summing a batch part by part, as the algorithms do with the sampler's parts, gives its
+    correction and gradient sums (ROUNDING)."""
+    assert check_parts(case) <= 1.0
 
 
 # -- (d) Ψ "reward_to_go" --------------------------------------------------------------------

@@ -315,6 +315,37 @@ def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
     assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
 
 
+def test_sample_parts_hands_over_the_part_that_comes_back_early():
+    policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
+    theta = policy.get_params()
+    local = make_env(ShortOrLongEnv)
+    uneven = 0
+    early: list[tuple[int, hapg.batch.Batch, float]] = []
+    with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
+        for k in range(6):
+            early.clear()
+            parts = s.sample_parts(
+                2, theta, on_early_part=lambda i, p: early.append((i, p, time.perf_counter()))
+            )
+            returned = time.perf_counter()
+            # Part w is worker w's share, whatever order they finished in.
+            for w, part in enumerate(parts):
+                share = rollout(
+                    local, policy, 50, 1, theta, None, np.random.SeedSequence(0, spawn_key=(0, k, w))
+                )[0]
+                for field in ("obs", "actions", "rewards", "lengths"):
+                    np.testing.assert_array_equal(getattr(part, field), getattr(share, field))
+            lengths = [part.n_steps for part in parts]
+            assert len(early) <= 1
+            if sorted(lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
+                uneven += 1
+                assert len(early) == 1
+                i, part, at = early[0]
+                assert part is parts[i] and lengths[i] == 1
+                assert returned - at > 0.03  # handed over while the other worker stepped
+    assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
+
+
 def test_worker_failure_is_reported():
     policy = _policy()
     with pytest.raises(hapg.sampling.WorkerError, match="cannot make"):

@@ -13,8 +13,10 @@ from envs_for_tests import NAN_ENV_ID
 
 import hapg
 from hapg.baselines import LinearFeatureBaseline
+from hapg.batch import Batch
 from hapg.checkpoint import load_checkpoint
 from hapg.presets import DEFAULT_CHANGES, TABLE_1
+from hapg.sampling import Sampler
 
 TIME_COLUMNS = {
     "time/fps",
@@ -136,6 +138,62 @@ def test_fitting_the_baseline_while_sampling_changes_no_bit(tmp_path, monkeypatc
     eager = _small(algo, tmp_path / "eager", workers=2).learn(3000)
     np.testing.assert_array_equal(deferred.policy.get_params(), eager.policy.get_params())
     assert _rows(tmp_path / "deferred") == _rows(tmp_path / "eager")
+
+
+def _parts_coming_back(order: str):
+    """Sampler.sample_parts as if the parts came back in ``order``: "together" (none early),
+    "in order" (all but the last early, first to last) or "reversed"."""
+    original = Sampler.sample_parts
+
+    def sample_parts(self, n_probes, theta, direction=None, *, stream=0, on_early_part=None):
+        parts = original(self, n_probes, theta, direction, stream=stream)
+        if on_early_part is not None and order != "together":
+            indices = list(range(len(parts)))
+            for i in (indices if order == "in order" else indices[::-1])[:-1]:
+                on_early_part(i, parts[i])
+        return parts
+
+    return sample_parts
+
+
+@pytest.mark.parametrize(
+    ("algo", "settings"),
+    [(hapg.HAPG, {}), (hapg.HAPG, {"center_adv": True}), (hapg.REINFORCE, {})],
+    ids=["hapg", "hapg-centred", "reinforce"],
+)
+def test_which_worker_comes_back_first_changes_no_bit(tmp_path, monkeypatch, algo, settings):
+    # Parts that come back early are weighed and summed at once, the rest after the last:
+    # the sums are added in worker order either way.
+    runs = {}
+    for order in ("together", "in order", "reversed"):
+        monkeypatch.setattr(Sampler, "sample_parts", _parts_coming_back(order))
+        runs[order] = _small(algo, tmp_path / order, workers=3, **settings).learn(3000)
+    monkeypatch.undo()
+    runs["as they come"] = _small(algo, tmp_path / "timed", workers=3, **settings).learn(3000)
+    theta = runs["together"].policy.get_params()
+    for order, run in runs.items():
+        np.testing.assert_array_equal(run.policy.get_params(), theta, err_msg=order)
+    for order in ("in order", "reversed"):
+        assert _rows(tmp_path / order) == _rows(tmp_path / "together")
+
+
+def test_a_batch_is_weighed_as_its_parts_end_to_end():
+    # REINFORCE centres the weights over the whole batch and takes its gradient on the whole
+    # batch, so its bits are those of weighing the batch at once if this holds.
+    algo = _small(hapg.REINFORCE, None, workers=3)
+    with Sampler(algo.config.env, algo.policy, horizon=200, seed=5, workers=3) as sampler:
+        theta = algo.policy.get_params()
+        first = sampler.sample_parts(900, theta)
+        algo.baseline.fit(
+            Batch.concatenate(first), np.linspace(-3.0, 7.0, sum(p.n_steps for p in first))
+        )
+        parts = sampler.sample_parts(900, theta)
+    batch = Batch.concatenate(parts)
+    weights, returns = algo._weights(batch, center=False)
+    weighed = [algo._weigh_part(part) for part in parts]
+    np.testing.assert_array_equal(weights, np.concatenate([w for w, _ in weighed]))
+    np.testing.assert_array_equal(returns, np.concatenate([r for _, r in weighed]))
+    assert np.any(weights != returns)  # the baseline took part
 
 
 def test_an_interrupt_after_the_deferred_fit_keeps_the_iteration_out(tmp_path, monkeypatch):

@@ -24,6 +24,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from hapg import _core
 from hapg.baselines import LinearFeatureBaseline
 from hapg.batch import Batch
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
@@ -36,6 +37,8 @@ from hapg.returns import center_and_scale, discounted_returns
 from hapg.sampling import Sampler, describe_env, make_env
 
 Callback = Callable[["Algorithm"], bool | None]
+#: An estimator's sum over the trajectories of a batch or part of one, given its weights Ψ.
+PartSum = Callable[[Batch, NDArray[np.float64]], NDArray[np.float64]]
 
 
 #: The sampler stream of the diagnostics batches (training samples on stream 0).
@@ -48,6 +51,16 @@ DIAGNOSTIC_KEYS = (
     "diagnostics/fresh_grad_norm",
     "diagnostics/fresh_half_cosine",
 )
+
+
+@contextmanager
+def _on_this_thread_only() -> Iterator[None]:
+    """Batched core calls made inside run on this thread alone (same bits)."""
+    _core.set_caller_only(True)
+    try:
+        yield
+    finally:
+        _core.set_caller_only(False)
 
 
 class TrainingError(RuntimeError):
@@ -112,8 +125,9 @@ class Algorithm:
         self.logger: Logger | None = None
         self.last_log: dict[str, Any] = {}  # the latest iteration's logged values, for callbacks
         # Where the last learn() call's time went: its wall time, the time inside the sampler,
-        # the workers' mean time inside env.step and env.reset, and their mean time done and
-        # waiting for the slowest of a call (Sampler.tail_seconds).
+        # the workers' mean time inside env.step and env.reset, their mean time done and
+        # waiting for the slowest of a call (Sampler.tail_seconds), and the slowest workers'
+        # time inside the env (Sampler.critical_env_seconds).
         self.timings: dict[str, float] = {}
         self._csv_rows = 0
         self._init_algo_state()
@@ -147,23 +161,77 @@ class Algorithm:
         self, batch: Batch, center: bool
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(Ψ minus the baseline's prediction, then centred if asked; the raw Ψ targets)."""
-        returns = discounted_returns(batch, self.config.gamma, self.config.psi)  # type: ignore[arg-type]
-        self._check_finite("return", returns)
-        weights = returns if self.baseline is None else returns - self.baseline.predict(batch)
+        weights, returns = self._weigh_part(batch)
         return (center_and_scale(weights) if center else weights), returns
 
-    def _while_sampling(self) -> None:
-        """Work for an idle core while the sampler's last worker finishes (``while_waiting``):
-        the baseline fit on the previous batch and the previous iteration's TensorBoard events.
+    def _weigh_part(self, part: Batch) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(Ψ minus the baseline's prediction, the raw Ψ targets) of a batch or a part of one.
 
-        Both are deferred, not skipped: with fewer than two workers, when the workers finish
-        together, or when a checkpoint or a diagnostic reads the baseline first, the fit runs
-        on that first read instead, and the events go out with the next dump.
+        Both are computed step by step within each trajectory, so a batch's weights are its
+        parts' weights placed end to end, bit for bit.
         """
-        if self.baseline is not None:
-            self.baseline.fit_deferred()
-        if self.logger is not None:
-            self.logger.write_pending()
+        returns = discounted_returns(part, self.config.gamma, self.config.psi)  # type: ignore[arg-type]
+        self._check_finite("return", returns)
+        weights = returns if self.baseline is None else returns - self.baseline.predict(part)
+        return weights, returns
+
+    def _sample_weighed(
+        self,
+        sampler: Sampler,
+        n_probes: int,
+        theta: NDArray[np.float64],
+        direction: NDArray[np.float64] | None = None,
+        *,
+        center: bool,
+        part_sum: PartSum | None = None,
+    ) -> tuple[Batch, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+        """Sample a batch; return it with its weights and Ψ targets (as :meth:`_weights` gives
+        them) and, given ``part_sum``, the sum of ``part_sum(part, weights)`` over its parts.
+
+        The sampler hands back one part per worker. A part that comes back while another
+        worker still steps is weighed at once, and summed too unless the weights are centred
+        over the whole batch, on this thread alone: one core is idle then. (Its weighing
+        completes the baseline's deferred fit on the previous batch first.) After the first
+        such part, the previous iteration's TensorBoard events are written, on the same core.
+        The remaining parts are weighed and summed when the last comes back, on every thread.
+
+        The parts' sums are added in worker order, so the result does not depend on which
+        worker came back first. With no workers or one, there is one part, the batch.
+        """
+        weighed: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        sums: dict[int, NDArray[np.float64]] = {}
+
+        def weigh(i: int, part: Batch) -> None:
+            weighed[i] = self._weigh_part(part)
+            if part_sum is not None and not center:
+                sums[i] = part_sum(part, weighed[i][0])
+
+        def weigh_early(i: int, part: Batch) -> None:
+            first = not weighed
+            with _on_this_thread_only():
+                weigh(i, part)
+            if first and self.logger is not None:
+                self.logger.write_pending()
+
+        parts = sampler.sample_parts(n_probes, theta, direction, on_early_part=weigh_early)
+        for i, part in enumerate(parts):
+            if i not in weighed:
+                weigh(i, part)
+        batch = parts[0] if len(parts) == 1 else Batch.concatenate(parts)
+        weights = np.concatenate([weighed[i][0] for i in range(len(parts))])
+        returns = np.concatenate([weighed[i][1] for i in range(len(parts))])
+        if center:
+            weights = center_and_scale(weights)
+        if part_sum is None:
+            return batch, weights, returns, None
+        if center:  # each part's sum needs the whole batch's centring: all are summed now
+            ends = np.cumsum([part.n_steps for part in parts])
+            for i, (part, w) in enumerate(zip(parts, np.split(weights, ends[:-1]), strict=True)):
+                sums[i] = part_sum(part, w)
+        total = sums[0]
+        for i in range(1, len(parts)):
+            total = total + sums[i]
+        return batch, weights, returns, total
 
     def _check_finite(self, what: str, values: NDArray[np.float64]) -> None:
         if not np.all(np.isfinite(values)):
@@ -247,6 +315,7 @@ class Algorithm:
                 "sample_seconds": sampler.sample_seconds,
                 "env_seconds": sampler.env_seconds,
                 "tail_seconds": sampler.tail_seconds,
+                "critical_env_seconds": sampler.critical_env_seconds,
             }
             sampler.close()
             if bar is not None:

@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from hapg.algos.base import Algorithm
 from hapg.batch import Batch
-from hapg.estimators import Policy, half_gradient_sums, hapg_correction, policy_gradient
+from hapg.estimators import Policy, correction_sum, gradient_sum, half_gradient_sums
 from hapg.logger import Logger
 from hapg.sampling import Sampler
 
@@ -62,21 +62,38 @@ class HAPG(Algorithm):
         theta = self.policy.get_params()
         epoch_start = self.epoch_iteration == 0
         if epoch_start:
-            batch = sampler.sample(c.m0, theta, while_waiting=self._while_sampling)
-            weights, returns = self._weights(batch, center=c.center_adv)
-            if c.restart_noise > 0.0:
+            if c.restart_noise > 0.0:  # the variance needs the batch's two halves
+                batch, weights, returns, _ = self._sample_weighed(
+                    sampler, c.m0, theta, center=c.center_adv
+                )
                 estimate, start_variance = _mean_and_half_variance(self.policy, batch, weights)
                 self.spread = _CorrectionSpread(len(estimate), start_variance)
             else:
-                estimate = policy_gradient(self.policy, batch, weights)
+                batch, weights, returns, total = self._sample_weighed(
+                    sampler,
+                    c.m0,
+                    theta,
+                    center=c.center_adv,
+                    part_sum=lambda part, w: gradient_sum(self.policy, part, w),
+                )
+                assert total is not None  # part_sum was given
+                estimate = total / batch.n_trajectories  # eq. (6)
             correction_norm = 0.0
         else:
             direction = theta - self.theta_prev
-            batch = sampler.sample(
-                c.m, self.theta_prev, direction, while_waiting=self._while_sampling
+            theta_prev = self.theta_prev
+            batch, weights, returns, total = self._sample_weighed(
+                sampler,
+                c.m,
+                theta_prev,
+                direction,
+                center=c.center_adv,
+                part_sum=lambda part, w: correction_sum(
+                    self.policy, part, w, theta_prev, direction
+                ),
             )
-            weights, returns = self._weights(batch, center=c.center_adv)
-            correction = hapg_correction(self.policy, batch, weights, self.theta_prev, direction)
+            assert total is not None  # part_sum was given
+            correction = total / batch.n_trajectories  # eq. (15)
             self._check_finite("HAPG correction", correction)
             estimate = self.estimate + correction  # eq. (13): g_t = g_{t−1} + Δ_t
             correction_norm = float(np.linalg.norm(correction))
@@ -97,7 +114,7 @@ class HAPG(Algorithm):
                 self.epoch_iteration = 0
             logger.record("train/estimate_relative_noise", float(noise))
         if self.baseline is not None:
-            self.baseline.defer_fit(batch, returns)  # see Algorithm._while_sampling
+            self.baseline.defer_fit(batch, returns)  # see Algorithm._sample_weighed
         logger.record("train/grad_norm", norm)
         logger.record("train/correction_norm", correction_norm)
         logger.record("train/epoch_start", int(epoch_start))

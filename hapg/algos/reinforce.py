@@ -39,8 +39,9 @@ class REINFORCE(Algorithm):
 
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
         theta = self.policy.get_params()
-        batch = sampler.sample(self.config.batch_size, theta, while_waiting=self._while_sampling)
-        weights, returns = self._weights(batch, center=self.config.center_adv)
+        batch, weights, returns, _ = self._sample_weighed(
+            sampler, self.config.batch_size, theta, center=self.config.center_adv
+        )
         gradient = policy_gradient(self.policy, batch, weights)
         self._check_finite("gradient estimate", gradient)
         step = self.optimizer.step(gradient)
@@ -48,7 +49,7 @@ class REINFORCE(Algorithm):
         self.policy.set_params(theta + step)
         self._last_gradient = (theta, gradient)  # for diagnostics, right after this iteration
         if self.baseline is not None:
-            self.baseline.defer_fit(batch, returns)  # see Algorithm._while_sampling
+            self.baseline.defer_fit(batch, returns)  # see Algorithm._sample_weighed
         logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
         logger.record("train/step_length", float(np.linalg.norm(step)))
         logger.record("train/learning_rate", self.config.lr)

@@ -5,6 +5,7 @@
 //! are added in group order, so every call returns the same bits whatever the thread count.
 
 use rayon::prelude::*;
+use std::cell::Cell;
 use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -55,6 +56,19 @@ pub fn num_threads() -> usize {
     pool().map_or(1, |pool| pool.current_num_threads())
 }
 
+thread_local! {
+    /// Whether this thread's batched calls stay on it (see [`set_caller_only`]).
+    static CALLER_ONLY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// While `on`, batched calls made from the calling thread run on that thread alone and wake
+/// no pool thread. The algorithms weigh a worker's part of a batch while another worker still
+/// steps its env: one core is idle then, and a pool thread on the other would slow that worker.
+/// The bits do not change: a call's result does not depend on the thread count.
+pub fn set_caller_only(on: bool) {
+    CALLER_ONLY.with(|caller_only| caller_only.set(on));
+}
+
 /// The chunks of `0..n`.
 pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
     (0..n.div_ceil(CHUNK)).map(move |c| c * CHUNK..((c + 1) * CHUNK).min(n))
@@ -74,8 +88,9 @@ pub fn chunks(n: usize) -> impl Iterator<Item = Range<usize>> + Clone {
 /// make the caller wait until the other thread had run its copy, which it does only once its
 /// own task is done. There the work goes to rayon's work stealing instead.
 fn run_tasks<T: Send>(n_tasks: usize, run: impl Fn(usize) -> T + Sync) -> Vec<T> {
-    if n_tasks <= 1 {
-        // One sample, or one chunk: no thread is woken, and the pool is not even looked up.
+    if n_tasks <= 1 || CALLER_ONLY.with(Cell::get) {
+        // One sample, or one chunk (or the caller asked): no thread is woken, and the pool is
+        // not even looked up.
         return (0..n_tasks).map(run).collect();
     }
     if rayon::current_thread_index().is_some() {
@@ -207,5 +222,32 @@ mod tests {
         // The case that motivated the even cut: 40 chunks.
         let sizes: Vec<usize> = groups(40).iter().map(|g| g.len()).collect();
         assert_eq!(sizes, [[3; 8], [2; 8]].concat());
+    }
+
+    /// With `set_caller_only(true)`, every task runs on the calling thread, in order; without
+    /// it, a pool thread takes part. The results are the same either way.
+    #[test]
+    fn caller_only_calls_wake_no_pool_thread() {
+        // The pool is global and the test threads share it: this test may build its own.
+        if num_threads() < 2 {
+            set_num_threads(2);
+        }
+        let run = || {
+            fold_items(64, Vec::new, |seen: &mut Vec<(usize, Option<usize>)>, i| {
+                std::thread::sleep(std::time::Duration::from_micros(200));
+                seen.push((i, rayon::current_thread_index()));
+            })
+        };
+        let pooled = run();
+        set_caller_only(true);
+        let alone = run();
+        set_caller_only(false);
+        let items = |groups: &[Vec<(usize, Option<usize>)>]| -> Vec<usize> {
+            groups.iter().flatten().map(|&(i, _)| i).collect()
+        };
+        assert_eq!(items(&alone), (0..64).collect::<Vec<_>>());
+        assert_eq!(items(&pooled), items(&alone));
+        assert!(alone.iter().flatten().all(|&(_, thread)| thread.is_none()));
+        assert!(pooled.iter().flatten().any(|&(_, thread)| thread.is_some()));
     }
 }

@@ -605,6 +605,12 @@ fn set_num_threads(threads: usize) {
     crate::parallel::set_num_threads(threads);
 }
 
+/// While `on`, batched calls from the calling thread run on it alone (same bits).
+#[pyfunction]
+fn set_caller_only(on: bool) {
+    crate::parallel::set_caller_only(on);
+}
+
 /// The number of threads that batched calls use.
 #[pyfunction]
 fn num_threads() -> usize {
@@ -620,5 +626,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<CategoricalMLP>()?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(set_caller_only, m)?)?;
     Ok(())
 }
