@@ -218,6 +218,18 @@ class WorkerError(RuntimeError):
     """A worker process failed; the message carries its traceback."""
 
 
+@dataclass
+class _Submitted:
+    """A call that :meth:`Sampler.submit` started and :meth:`Sampler.collect` has not returned."""
+
+    started: float
+    n_shares: int
+    active: list[int]
+    first_seed: np.random.SeedSequence
+    # Without workers, the call's arguments: it runs in collect().
+    request: tuple[int, NDArray[np.float64], NDArray[np.float64] | None] | None
+
+
 class Sampler:
     """Samples batches of complete trajectories at given parameters, with ``workers`` processes.
 
@@ -253,6 +265,7 @@ class Sampler:
         # part of sample()'s wall time that the run spent stepping an env on its critical path.
         self.critical_env_seconds = 0.0
         self._policy = policy
+        self._submitted: _Submitted | None = None
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
@@ -324,16 +337,28 @@ class Sampler:
         on_early_part: Callable[[int, Batch], None] | None = None,
     ) -> list[Batch]:
         """:meth:`sample`'s batch as the workers' parts, in worker order (one part without
-        workers); :meth:`sample` returns their concatenation.
+        workers); :meth:`sample` returns their concatenation. The same as :meth:`submit`
+        then :meth:`collect`."""
+        self.submit(n_probes, theta, direction, stream=stream)
+        return self.collect(on_early_part)
 
-        ``on_early_part(i, part)`` is called for each part (``i`` its place in the returned
-        list) that comes back while another worker still runs the last trajectory of its
-        share, in the order they come back. A core is idle then, and the caller can start on
-        that part (the algorithms weigh and sum it there). Parts that come back last are not
-        passed to it.
+    def submit(
+        self,
+        n_probes: int,
+        theta: NDArray[np.float64],
+        direction: NDArray[np.float64] | None = None,
+        *,
+        stream: int = 0,
+    ) -> None:
+        """Start :meth:`sample_parts`'s call and return at once; :meth:`collect` returns its
+        parts. The workers step while the caller does other work (the algorithms log the
+        iteration that chose this batch). One call is out at a time; without workers, the
+        trajectories run in :meth:`collect`.
         """
         if n_probes < 1:
             raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
+        if self._submitted is not None:
+            raise RuntimeError("sampler: a batch is out already; collect it first")
         started = time.perf_counter()
         call = self.calls.get(stream, 0)
         shares = [n_probes // max(self.n_workers, 1)] * max(self.n_workers, 1)
@@ -343,22 +368,55 @@ class Sampler:
             np.random.SeedSequence(self.seed, spawn_key=(stream, call, w))
             for w in range(len(shares))
         ]
-        if self._local_env is not None:
-            batch, stats = rollout(
-                self._local_env, self._policy, self.horizon, n_probes, theta, direction, seeds[0]
-            )
-            results = [(batch, stats)]
-        else:
-            active = [w for w, share in enumerate(shares) if share > 0]
+        active = [w for w, share in enumerate(shares) if share > 0]
+        if self._local_env is None:
             for w in active:
                 self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
-            results = self._collect(active, on_early_part)
+            request = None
+        else:  # copies: the caller may change its arrays before collect()
+            request = (n_probes, theta.copy(), None if direction is None else direction.copy())
         self.calls[stream] = call + 1
+        self._submitted = _Submitted(started, len(shares), active, seeds[0], request)
+
+    @property
+    def busy(self) -> bool:
+        """Whether a submitted batch has not been collected yet."""
+        return self._submitted is not None
+
+    def collect(self, on_early_part: Callable[[int, Batch], None] | None = None) -> list[Batch]:
+        """The parts of the batch that :meth:`submit` started, in worker order.
+
+        ``on_early_part(i, part)`` is called for each part (``i`` its place in the returned
+        list) that comes back while another worker still runs the last trajectory of its
+        share, in the order they come back. A core is idle then, and the caller can start on
+        that part (the algorithms weigh and sum it there). Parts that come back last are not
+        passed to it.
+        """
+        submitted = self._submitted
+        if submitted is None:
+            raise RuntimeError("sampler: no batch was submitted")
+        self._submitted = None
+        if submitted.request is not None:
+            assert self._local_env is not None
+            n_probes, theta, direction = submitted.request
+            results = [
+                rollout(
+                    self._local_env,
+                    self._policy,
+                    self.horizon,
+                    n_probes,
+                    theta,
+                    direction,
+                    submitted.first_seed,
+                )
+            ]
+        else:
+            results = self._collect(submitted.active, on_early_part)
         self.last_stats = [stats for _, stats in results]
-        self.sample_seconds += time.perf_counter() - started
-        self.env_seconds += sum(s.env_seconds for s in self.last_stats) / len(shares)
+        self.sample_seconds += time.perf_counter() - submitted.started
+        self.env_seconds += sum(s.env_seconds for s in self.last_stats) / submitted.n_shares
         totals = [s.total_seconds for s in self.last_stats]
-        self.tail_seconds += max(totals) - sum(totals) / len(shares)
+        self.tail_seconds += max(totals) - sum(totals) / submitted.n_shares
         slowest = max(self.last_stats, key=lambda s: s.total_seconds)
         self.critical_env_seconds += slowest.env_seconds
         return [batch for batch, _ in results]
@@ -387,13 +445,16 @@ class Sampler:
         return [results[i] for i in range(len(active))]
 
     def close(self) -> None:
-        """Stop the workers (idempotent)."""
+        """Stop the workers (idempotent). A batch still out is dropped without waiting."""
+        out, self._submitted = self._submitted is not None, None
         for conn in self._conns:
             try:
                 conn.send(("close",))
             except (BrokenPipeError, OSError):
                 pass
         for proc in self._procs:
+            if out:
+                proc.terminate()
             proc.join(timeout=2)
             if proc.is_alive():
                 proc.terminate()

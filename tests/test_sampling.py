@@ -331,7 +331,13 @@ def test_sample_parts_hands_over_the_part_that_comes_back_early():
             # Part w is worker w's share, whatever order they finished in.
             for w, part in enumerate(parts):
                 share = rollout(
-                    local, policy, 50, 1, theta, None, np.random.SeedSequence(0, spawn_key=(0, k, w))
+                    local,
+                    policy,
+                    50,
+                    1,
+                    theta,
+                    None,
+                    np.random.SeedSequence(0, spawn_key=(0, k, w)),
                 )[0]
                 for field in ("obs", "actions", "rewards", "lengths"):
                     np.testing.assert_array_equal(getattr(part, field), getattr(share, field))
@@ -344,6 +350,22 @@ def test_sample_parts_hands_over_the_part_that_comes_back_early():
                 assert part is parts[i] and lengths[i] == 1
                 assert returned - at > 0.03  # handed over while the other worker stepped
     assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
+
+
+def test_one_batch_is_out_at_a_time_and_close_drops_it_without_waiting():
+    policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
+    theta = policy.get_params()
+    with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
+        s.submit(2, theta)
+        assert s.busy
+        with pytest.raises(RuntimeError, match="out already"):
+            s.submit(2, theta)
+        assert len(s.collect()) == 2 and not s.busy
+        with pytest.raises(RuntimeError, match="no batch"):
+            s.collect()
+        s.submit(1000, theta)  # 500 steps of 2 ms per worker: at least 1 s
+        closing = time.perf_counter()
+    assert time.perf_counter() - closing < 0.5
 
 
 def test_worker_failure_is_reported():

@@ -141,19 +141,19 @@ def test_fitting_the_baseline_while_sampling_changes_no_bit(tmp_path, monkeypatc
 
 
 def _parts_coming_back(order: str):
-    """Sampler.sample_parts as if the parts came back in ``order``: "together" (none early),
+    """Sampler.collect as if the parts came back in ``order``: "together" (none early),
     "in order" (all but the last early, first to last) or "reversed"."""
-    original = Sampler.sample_parts
+    original = Sampler.collect
 
-    def sample_parts(self, n_probes, theta, direction=None, *, stream=0, on_early_part=None):
-        parts = original(self, n_probes, theta, direction, stream=stream)
+    def collect(self, on_early_part=None):
+        parts = original(self)
         if on_early_part is not None and order != "together":
             indices = list(range(len(parts)))
             for i in (indices if order == "in order" else indices[::-1])[:-1]:
                 on_early_part(i, parts[i])
         return parts
 
-    return sample_parts
+    return collect
 
 
 @pytest.mark.parametrize(
@@ -166,7 +166,7 @@ def test_which_worker_comes_back_first_changes_no_bit(tmp_path, monkeypatch, alg
     # the sums are added in worker order either way.
     runs = {}
     for order in ("together", "in order", "reversed"):
-        monkeypatch.setattr(Sampler, "sample_parts", _parts_coming_back(order))
+        monkeypatch.setattr(Sampler, "collect", _parts_coming_back(order))
         runs[order] = _small(algo, tmp_path / order, workers=3, **settings).learn(3000)
     monkeypatch.undo()
     runs["as they come"] = _small(algo, tmp_path / "timed", workers=3, **settings).learn(3000)
@@ -246,12 +246,15 @@ def test_tensorboard_gets_every_iteration(tmp_path):
         assert [(step, np.float32(value)) for step, value in scalars[key]] == expected
 
 
-def test_interrupt_keeps_the_last_complete_iteration(tmp_path):
+@pytest.mark.parametrize("workers", [0, 2])
+def test_interrupt_keeps_the_last_complete_iteration(tmp_path, workers):
+    # With workers, the next iteration's batch is out when the callback runs: the checkpoint
+    # must not count its sampler call.
     def stop_at_five(algo):
         if algo.iteration == 5:
             raise KeyboardInterrupt
 
-    run = _small(hapg.HAPG, tmp_path / "run", checkpoint_every=100)
+    run = _small(hapg.HAPG, tmp_path / "run", checkpoint_every=100, workers=workers)
     with pytest.raises(KeyboardInterrupt):
         run.learn(10_000, callback=stop_at_five)
     _, meta = load_checkpoint(tmp_path / "run")
@@ -260,8 +263,18 @@ def test_interrupt_keeps_the_last_complete_iteration(tmp_path):
     resumed = hapg.load(tmp_path / "run")
     resumed.verbose = 0
     resumed.learn(6000)
-    straight = _small(hapg.HAPG, tmp_path / "straight").learn(6000)
+    straight = _small(hapg.HAPG, tmp_path / "straight", workers=workers).learn(6000)
     np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
+
+
+def test_a_run_stopped_by_its_callback_goes_on_as_if_never_stopped(tmp_path):
+    straight = _small(hapg.HAPG, tmp_path / "straight", workers=2).learn(6000)
+    stopped = _small(hapg.HAPG, tmp_path / "stopped", workers=2)
+    stopped.learn(6000, callback=lambda algo: algo.iteration < 4)
+    assert stopped.iteration == 4
+    stopped.learn(6000)  # the same object, a new sampler
+    np.testing.assert_array_equal(straight.policy.get_params(), stopped.policy.get_params())
+    assert _rows(tmp_path / "straight") == _rows(tmp_path / "stopped")
 
 
 def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(tmp_path):

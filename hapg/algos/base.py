@@ -145,8 +145,16 @@ class Algorithm:
         """Create the algorithm's own state (optimizer, running estimate)."""
         raise NotImplementedError
 
+    def _batch_request(
+        self,
+    ) -> tuple[int, NDArray[np.float64], NDArray[np.float64] | None]:
+        """What the next iteration samples: (probes, θ, direction v or None), from the state
+        the last iteration left."""
+        raise NotImplementedError
+
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
-        """Sample, estimate, step θ, record the algorithm's own log keys; return the batch."""
+        """Sample the batch of :meth:`_batch_request` (with :meth:`_sample_weighed`),
+        estimate, step θ, record the algorithm's own log keys; return the batch."""
         raise NotImplementedError
 
     def _get_algo_state(self) -> dict[str, NDArray[Any]]:
@@ -176,17 +184,11 @@ class Algorithm:
         return weights, returns
 
     def _sample_weighed(
-        self,
-        sampler: Sampler,
-        n_probes: int,
-        theta: NDArray[np.float64],
-        direction: NDArray[np.float64] | None = None,
-        *,
-        center: bool,
-        part_sum: PartSum | None = None,
+        self, sampler: Sampler, *, center: bool, part_sum: PartSum | None = None
     ) -> tuple[Batch, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
-        """Sample a batch; return it with its weights and Ψ targets (as :meth:`_weights` gives
-        them) and, given ``part_sum``, the sum of ``part_sum(part, weights)`` over its parts.
+        """Sample the batch of :meth:`_batch_request` (the run loop may have submitted it
+        already); return it with its weights and Ψ targets (as :meth:`_weights` gives them)
+        and, given ``part_sum``, the sum of ``part_sum(part, weights)`` over its parts.
 
         The sampler hands back one part per worker. A part that comes back while another
         worker still steps is weighed at once, and summed too unless the weights are centred
@@ -213,7 +215,9 @@ class Algorithm:
             if first and self.logger is not None:
                 self.logger.write_pending()
 
-        parts = sampler.sample_parts(n_probes, theta, direction, on_early_part=weigh_early)
+        if not sampler.busy:
+            sampler.submit(*self._batch_request())
+        parts = sampler.collect(on_early_part=weigh_early)
         for i, part in enumerate(parts):
             if i not in weighed:
                 weigh(i, part)
@@ -288,6 +292,11 @@ class Algorithm:
                     self.iteration += 1
                     self.num_timesteps += batch.n_steps
                     self.sampler_calls = dict(sampler.calls)
+                    if self.num_timesteps < total:
+                        # The workers start on the next batch while this iteration is logged
+                        # and saved (its call is not in sampler_calls until it is complete);
+                        # a run that stops here drops it (Sampler.close).
+                        sampler.submit(*self._batch_request())
                     self.elapsed_seconds = time.perf_counter() - started
                     self._record_common(logger, batch, steps_at_start)
                     # This iteration's time in the sampler, and the workers' mean time in the env.

@@ -57,22 +57,24 @@ class HAPG(Algorithm):
         self.epoch_iteration = 0  # iterations since the epoch's large batch (0: take one now)
         self.spread = _CorrectionSpread(d)  # for restart_noise
 
+    def _batch_request(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64] | None]:
+        c, theta = self.config, self.policy.get_params()
+        if self.epoch_iteration == 0:
+            return c.m0, theta, None  # the epoch's large batch, at θ_t
+        return c.m, self.theta_prev, theta - self.theta_prev  # at θ_{t−1} + a_j v
+
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
         c = self.config
         theta = self.policy.get_params()
         epoch_start = self.epoch_iteration == 0
         if epoch_start:
             if c.restart_noise > 0.0:  # the variance needs the batch's two halves
-                batch, weights, returns, _ = self._sample_weighed(
-                    sampler, c.m0, theta, center=c.center_adv
-                )
+                batch, weights, returns, _ = self._sample_weighed(sampler, center=c.center_adv)
                 estimate, start_variance = _mean_and_half_variance(self.policy, batch, weights)
                 self.spread = _CorrectionSpread(len(estimate), start_variance)
             else:
                 batch, weights, returns, total = self._sample_weighed(
                     sampler,
-                    c.m0,
-                    theta,
                     center=c.center_adv,
                     part_sum=lambda part, w: gradient_sum(self.policy, part, w),
                 )
@@ -84,9 +86,6 @@ class HAPG(Algorithm):
             theta_prev = self.theta_prev
             batch, weights, returns, total = self._sample_weighed(
                 sampler,
-                c.m,
-                theta_prev,
-                direction,
                 center=c.center_adv,
                 part_sum=lambda part, w: correction_sum(
                     self.policy, part, w, theta_prev, direction

@@ -37,11 +37,12 @@ class REINFORCE(Algorithm):
             Adam(c.lr, self.policy.num_params) if c.optimizer == "adam" else SGD(c.lr)
         )
 
+    def _batch_request(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64] | None]:
+        return self.config.batch_size, self.policy.get_params(), None
+
     def _iteration(self, sampler: Sampler, logger: Logger) -> Batch:
         theta = self.policy.get_params()
-        batch, weights, returns, _ = self._sample_weighed(
-            sampler, self.config.batch_size, theta, center=self.config.center_adv
-        )
+        batch, weights, returns, _ = self._sample_weighed(sampler, center=self.config.center_adv)
         gradient = policy_gradient(self.policy, batch, weights)
         self._check_finite("gradient estimate", gradient)
         step = self.optimizer.step(gradient)
