@@ -48,12 +48,13 @@ DEFAULT_CHANGES: dict[str, dict[str, Any]] = {
     # `python benchmarks/cartpole_settings.py` (5e5 probes, seeds 0–7, 2 workers; its output is
     # in benchmarks/results_cartpole_settings.txt): with Table 1's settings (no baseline,
     # |M0| = 1000, |M| = 100) HAPG ended below where it started on 7 of 8 seeds (median
-    # return of the last 10 % of the budget: 146), while REINFORCE reached 1000. The inner
+    # return of the last 10 % of the budget: 182), while REINFORCE reached 1000. The inner
     # batches were too small for the variance of Δ without a baseline. With the linear
-    # baseline, |M0| = 5000 and |M| = 2000 it rose on 7 of 8 (median 832; with |M| = 1000,
-    # 7 of 8, median 642; before the core's own GEMM kernels changed the bits of large
-    # batches, 761 and 560 with 6 of 8). Both algorithms get the baseline, as both did in the
-    # paper's runs.
+    # baseline, |M0| = 5000 and |M| = 2000 it rose on 6 of 8 (median 832; with |M| = 1000,
+    # 6 of 8, median 691). Runs whose last bits differ go their own ways: before HAPG summed
+    # its batches worker part by worker part these were 7 of 8 with 832 and 642, and before
+    # the core's own GEMM kernels, 761 and 560 with 6 of 8. Both algorithms get the
+    # baseline, as both did in the paper's runs.
     "CartPole": {"baseline": "linear", "m0": 5000, "m": 2000},
 }
 

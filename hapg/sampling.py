@@ -1,7 +1,10 @@
 """Run trajectories with a Rust-core policy on Gymnasium envs, in worker processes.
 
 Each worker owns one env and one copy of the policy. Per call, only θ (and, for HAPG's inner
-batches, a direction v) goes out, and one flat :class:`~hapg.batch.Batch` comes back.
+batches, a direction v) goes out, and one flat :class:`~hapg.batch.Batch` per worker comes
+back: :meth:`Sampler.sample` returns them end to end, :meth:`Sampler.sample_parts` one by one,
+and :meth:`Sampler.submit` with :meth:`Sampler.collect` lets the caller work while the workers
+step.
 
 Counting (design.md §2). Every ``env.step`` is a system probe, and a batch is made of complete
 trajectories: a worker starts episodes until its share of the probe budget is reached, then
