@@ -19,10 +19,12 @@ excluded; the whole ``learn`` call is shown beside it). It splits into:
   (``Sampler.tail_seconds``: max − mean of their rollout times). Each worker finishes the
   trajectory in flight when its share is reached, so the shares end unevenly, and unevenly
   fast cores add to it.
-* rest of sampling: the rest of each sample call outside env.step and env.reset: the
-  workers' own loop (the policy's draw, buffer writes), θ out and the batch back, wake-ups.
-* update: the main process between sample calls (estimator, baseline, step, logging,
-  checkpoints), while the workers wait.
+* rest of sampling: the rest of each sample call (from its submit to the end of its collect)
+  outside env.step and env.reset: the workers' own loop (the policy's draw, buffer writes), θ
+  out and the batch back, wake-ups, and what the main process does meanwhile (the previous
+  iteration's CSV row and checkpoint, the parts weighed as they come back).
+* update: the main process from the end of a collect to the next submit (the last parts'
+  weights and sums, the step, the checks), while the workers wait.
 
 The same run is also measured along its critical path: 1 − (env time of each sample call's
 slowest worker, the one the call waited for) / wall time. That is the share of the wall time

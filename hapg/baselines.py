@@ -7,9 +7,10 @@ algorithms fit it *after* using it on a batch, so each batch is weighed by a bas
 earlier data, which keeps the estimators unbiased.
 
 Because the next batch does not need the fit until it comes back, the algorithms hand a batch
-over with :meth:`LinearFeatureBaseline.defer_fit` and the sampler runs the fit while the last
-worker finishes its trajectory (a core is idle then). Every read of the weights completes a
-deferred fit first, so the weights are the same, bit for bit, as with an immediate fit.
+over with :meth:`LinearFeatureBaseline.defer_fit`, and the fit runs when the weights are next
+read: usually when the next batch's first part is weighed while the last worker finishes its
+trajectory (a core is idle then). Every read of the weights completes a deferred fit first, so
+the weights are the same, bit for bit, as with an immediate fit.
 """
 
 from __future__ import annotations

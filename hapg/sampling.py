@@ -226,11 +226,15 @@ class _Submitted:
     """A call that :meth:`Sampler.submit` started and :meth:`Sampler.collect` has not returned."""
 
     started: float
+    stream: int
+    call: int
     n_shares: int
     active: list[int]
     first_seed: np.random.SeedSequence
-    # Without workers, the call's arguments: it runs in collect().
-    request: tuple[int, NDArray[np.float64], NDArray[np.float64] | None] | None
+    # The call's arguments (copies): without workers it runs in collect().
+    n_probes: int
+    theta: NDArray[np.float64]
+    direction: NDArray[np.float64] | None
 
 
 class Sampler:
@@ -256,8 +260,9 @@ class Sampler:
         self.n_workers = workers
         self.calls: dict[int, int] = {}
         self.last_stats: list[RolloutStats] = []
-        # Wall time inside sample(), and the part of it the workers spent in env.step and
-        # env.reset (the mean over the workers of each call): what a run's time splits into.
+        # Wall time from each call's submit() to the end of its collect() (other work the
+        # caller did in between included), and the part of it the workers spent in env.step
+        # and env.reset (the mean over the workers of each call).
         self.sample_seconds = 0.0
         self.env_seconds = 0.0
         # The part of sample()'s wall time that a worker, on average, spent done and waiting
@@ -362,6 +367,8 @@ class Sampler:
             raise ValueError(f"n_probes: expected a positive number of steps, got {n_probes}")
         if self._submitted is not None:
             raise RuntimeError("sampler: a batch is out already; collect it first")
+        if self.n_workers > 0 and not self._conns:
+            raise WorkerError("the sampler is closed")
         started = time.perf_counter()
         call = self.calls.get(stream, 0)
         shares = [n_probes // max(self.n_workers, 1)] * max(self.n_workers, 1)
@@ -373,17 +380,59 @@ class Sampler:
         ]
         active = [w for w, share in enumerate(shares) if share > 0]
         if self._local_env is None:
-            for w in active:
-                self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
-            request = None
-        else:  # copies: the caller may change its arrays before collect()
-            request = (n_probes, theta.copy(), None if direction is None else direction.copy())
+            try:
+                for w in active:
+                    self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
+            except OSError:  # a worker died: the others may have started, so stop them all
+                self.close()
+                raise WorkerError("a sampler worker exited unexpectedly") from None
         self.calls[stream] = call + 1
-        self._submitted = _Submitted(started, len(shares), active, seeds[0], request)
+        self._submitted = _Submitted(
+            started,
+            stream,
+            call,
+            len(shares),
+            active,
+            seeds[0],
+            n_probes,
+            theta.copy(),  # copies: the caller may change its arrays before collect()
+            None if direction is None else direction.copy(),
+        )
+
+    def is_out(
+        self,
+        n_probes: int,
+        theta: NDArray[np.float64],
+        direction: NDArray[np.float64] | None = None,
+        *,
+        stream: int = 0,
+    ) -> bool:
+        """Whether the batch that is out is this call's, to the bit."""
+        out = self._submitted
+        if out is None or (out.n_probes, out.stream) != (n_probes, stream):
+            return False
+        if (out.direction is None) != (direction is None):
+            return False
+        if out.direction is not None and direction is not None:
+            if not np.array_equal(out.direction, direction):
+                return False
+        return bool(np.array_equal(out.theta, theta))
+
+    def discard(self) -> None:
+        """Wait for the batch that is out, drop it and take its call back, so that the next
+        call gets its seeds (the algorithms resubmit when a callback changed the state that
+        chose it)."""
+        out = self._submitted
+        if out is None:
+            return
+        if self._local_env is None:
+            self._collect(out.active, None)
+        self._submitted = None
+        self.calls[out.stream] = out.call
 
     @property
     def busy(self) -> bool:
-        """Whether a submitted batch has not been collected yet."""
+        """Whether a batch was submitted and has not been returned by :meth:`collect`."""
         return self._submitted is not None
 
     def collect(self, on_early_part: Callable[[int, Batch], None] | None = None) -> list[Batch]:
@@ -398,23 +447,26 @@ class Sampler:
         submitted = self._submitted
         if submitted is None:
             raise RuntimeError("sampler: no batch was submitted")
-        self._submitted = None
-        if submitted.request is not None:
-            assert self._local_env is not None
-            n_probes, theta, direction = submitted.request
-            results = [
-                rollout(
-                    self._local_env,
-                    self._policy,
-                    self.horizon,
-                    n_probes,
-                    theta,
-                    direction,
-                    submitted.first_seed,
-                )
-            ]
+        if self._local_env is not None:
+            try:
+                results = [
+                    rollout(
+                        self._local_env,
+                        self._policy,
+                        self.horizon,
+                        submitted.n_probes,
+                        submitted.theta,
+                        submitted.direction,
+                        submitted.first_seed,
+                    )
+                ]
+            finally:
+                self._submitted = None
         else:
+            # Still out until every part is in: a close() on the way (Ctrl-C, an error in
+            # on_early_part) stops the workers without waiting for them.
             results = self._collect(submitted.active, on_early_part)
+        self._submitted = None
         self.last_stats = [stats for _, stats in results]
         self.sample_seconds += time.perf_counter() - submitted.started
         self.env_seconds += sum(s.env_seconds for s in self.last_stats) / submitted.n_shares

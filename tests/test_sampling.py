@@ -279,6 +279,16 @@ def test_bad_envs_are_named():
         )
 
 
+def _one_step_shares(env, policy, theta, call: int) -> list[hapg.batch.Batch]:
+    """What each of 2 workers samples in call ``call`` of a 2-probe sampler with seed 0."""
+    return [
+        rollout(env, policy, 50, 1, theta, None, np.random.SeedSequence(0, spawn_key=(0, call, w)))[
+            0
+        ]
+        for w in range(2)
+    ]
+
+
 def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
     policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
     theta = policy.get_params()
@@ -291,18 +301,7 @@ def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
             batch = s.sample(2, theta, while_waiting=note)
             returned = time.perf_counter()
             # The batch is worker 0's share then worker 1's, whatever order they finished in.
-            parts = [
-                rollout(
-                    local,
-                    policy,
-                    50,
-                    1,
-                    theta,
-                    None,
-                    np.random.SeedSequence(0, spawn_key=(0, k, w)),
-                )[0]
-                for w in range(2)
-            ]
+            parts = _one_step_shares(local, policy, theta, call=k)
             for field in ("obs", "actions", "rewards", "lengths"):
                 np.testing.assert_array_equal(
                     getattr(batch, field), np.concatenate([getattr(p, field) for p in parts])
@@ -329,16 +328,9 @@ def test_sample_parts_hands_over_the_part_that_comes_back_early():
             )
             returned = time.perf_counter()
             # Part w is worker w's share, whatever order they finished in.
-            for w, part in enumerate(parts):
-                share = rollout(
-                    local,
-                    policy,
-                    50,
-                    1,
-                    theta,
-                    None,
-                    np.random.SeedSequence(0, spawn_key=(0, k, w)),
-                )[0]
+            for part, share in zip(
+                parts, _one_step_shares(local, policy, theta, call=k), strict=True
+            ):
                 for field in ("obs", "actions", "rewards", "lengths"):
                     np.testing.assert_array_equal(getattr(part, field), getattr(share, field))
             lengths = [part.n_steps for part in parts]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from envs_for_tests import NAN_ENV_ID
+from envs_for_tests import NAN_ENV_ID, NanAfterEnv
 
 import hapg
 from hapg.baselines import LinearFeatureBaseline
@@ -189,7 +189,7 @@ def test_a_batch_is_weighed_as_its_parts_end_to_end():
         )
         parts = sampler.sample_parts(900, theta)
     batch = Batch.concatenate(parts)
-    weights, returns = algo._weights(batch, center=False)
+    weights, returns = algo._weigh_part(batch)
     weighed = [algo._weigh_part(part) for part in parts]
     np.testing.assert_array_equal(weights, np.concatenate([w for w, _ in weighed]))
     np.testing.assert_array_equal(returns, np.concatenate([r for _, r in weighed]))
@@ -267,6 +267,24 @@ def test_interrupt_keeps_the_last_complete_iteration(tmp_path, workers):
     np.testing.assert_array_equal(straight.policy.get_params(), resumed.policy.get_params())
 
 
+def test_a_callback_that_changes_theta_changes_the_next_batch(tmp_path):
+    # The next batch is out when the callback runs; if the callback moves θ, the iteration
+    # drops it and samples at the new θ, with the same seeds, as a run stopped there, moved
+    # by hand and resumed does.
+    def halve_at_three(algo):
+        if algo.iteration == 3:
+            algo.policy.set_params(algo.policy.get_params() * 0.5)
+
+    moved = _small(hapg.REINFORCE, tmp_path / "moved", workers=2)
+    moved.learn(4000, callback=halve_at_three)
+    by_hand = _small(hapg.REINFORCE, tmp_path / "by_hand", workers=2)
+    by_hand.learn(4000, callback=lambda algo: algo.iteration < 3)
+    by_hand.policy.set_params(by_hand.policy.get_params() * 0.5)
+    by_hand.learn(4000)
+    np.testing.assert_array_equal(moved.policy.get_params(), by_hand.policy.get_params())
+    assert _rows(tmp_path / "moved") == _rows(tmp_path / "by_hand")
+
+
 def test_a_run_stopped_by_its_callback_goes_on_as_if_never_stopped(tmp_path):
     straight = _small(hapg.HAPG, tmp_path / "straight", workers=2).learn(6000)
     stopped = _small(hapg.HAPG, tmp_path / "stopped", workers=2)
@@ -277,15 +295,29 @@ def test_a_run_stopped_by_its_callback_goes_on_as_if_never_stopped(tmp_path):
     assert _rows(tmp_path / "straight") == _rows(tmp_path / "stopped")
 
 
-def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(tmp_path):
+@pytest.mark.parametrize(("workers", "bad_iteration"), [(0, 3), (2, 6)])
+def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(
+    tmp_path, monkeypatch, workers, bad_iteration
+):
+    # Each env's rewards turn NaN after its 300th step: with 2 workers each steps 50 a batch.
+    # There the NaN is found while weighing a part that came back early, or the last part.
+    # The workers cannot make the env from its id (only this process registered it), so
+    # they get its class.
+    monkeypatch.setattr(
+        hapg.algos.base, "Sampler", lambda env, *args, **kw: Sampler(NanAfterEnv, *args, **kw)
+    )
     run = hapg.REINFORCE(
-        NAN_ENV_ID, seed=0, verbose=0, workers=0, batch_size=100, checkpoint_every=1,
+        NAN_ENV_ID, seed=0, verbose=0, workers=workers, batch_size=100, checkpoint_every=1,
         run_dir=tmp_path / "run",
     )  # fmt: skip
-    with pytest.raises(hapg.TrainingError, match=r"iteration 3: the return is not finite"):
+    with pytest.raises(
+        hapg.TrainingError, match=rf"iteration {bad_iteration}: the return is not finite"
+    ):
         run.learn(10_000)
     _, meta = load_checkpoint(tmp_path / "run")
-    assert meta["iteration"] == 3 and meta["num_timesteps"] == 300
+    assert meta["iteration"] == bad_iteration
+    assert meta["num_timesteps"] == 100 * bad_iteration
+    assert meta["sampler_calls"] == {"0": bad_iteration}
 
 
 def test_learns_on_the_continuous_cartpole():

@@ -1,7 +1,9 @@
 """What REINFORCE and HAPG share: the run loop, logging, checkpoints, save/load and evaluate.
 
-An algorithm subclass supplies one method, :meth:`Algorithm._iteration`, which samples its
-batch, estimates the gradient and steps θ; and the arrays of its own state. Everything else,
+An algorithm subclass supplies :meth:`Algorithm._batch_request`, what its next batch is;
+:meth:`Algorithm._iteration`, which samples that batch through
+:meth:`Algorithm._sample_weighed`, estimates the gradient and steps θ;
+:meth:`Algorithm._diagnostic_estimate`; and the arrays of its own state. Everything else,
 including what a checkpoint holds and how a run resumes bit for bit, lives here.
 """
 
@@ -34,7 +36,7 @@ from hapg.logger import Logger
 from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy
 from hapg.presets import make_config
 from hapg.returns import center_and_scale, discounted_returns
-from hapg.sampling import Sampler, describe_env, make_env
+from hapg.sampling import Sampler, WorkerError, describe_env, make_env
 
 Callback = Callable[["Algorithm"], bool | None]
 #: An estimator's sum over the trajectories of a batch or part of one, given its weights Ψ.
@@ -56,8 +58,8 @@ DIAGNOSTIC_KEYS = (
 @contextmanager
 def _on_this_thread_only() -> Iterator[None]:
     """Batched core calls made inside run on this thread alone (same bits)."""
-    _core.set_caller_only(True)
     try:
+        _core.set_caller_only(True)
         yield
     finally:
         _core.set_caller_only(False)
@@ -165,13 +167,6 @@ class Algorithm:
 
     # -- shared pieces the algorithms call --------------------------------------------------
 
-    def _weights(
-        self, batch: Batch, center: bool
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(Ψ minus the baseline's prediction, then centred if asked; the raw Ψ targets)."""
-        weights, returns = self._weigh_part(batch)
-        return (center_and_scale(weights) if center else weights), returns
-
     def _weigh_part(self, part: Batch) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(Ψ minus the baseline's prediction, the raw Ψ targets) of a batch or a part of one.
 
@@ -187,8 +182,9 @@ class Algorithm:
         self, sampler: Sampler, *, center: bool, part_sum: PartSum | None = None
     ) -> tuple[Batch, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
         """Sample the batch of :meth:`_batch_request` (the run loop may have submitted it
-        already); return it with its weights and Ψ targets (as :meth:`_weights` gives them)
-        and, given ``part_sum``, the sum of ``part_sum(part, weights)`` over its parts.
+        already); return it with its weights (Ψ minus the baseline, centred over the batch if
+        ``center``) and Ψ targets and, given ``part_sum``, the sum of ``part_sum(part,
+        weights)`` over its parts.
 
         The sampler hands back one part per worker. A part that comes back while another
         worker still steps is weighed at once, and summed too unless the weights are centred
@@ -215,8 +211,11 @@ class Algorithm:
             if first and self.logger is not None:
                 self.logger.write_pending()
 
+        request = self._batch_request()
+        if sampler.busy and not sampler.is_out(*request):
+            sampler.discard()  # a callback changed what this iteration samples
         if not sampler.busy:
-            sampler.submit(*self._batch_request())
+            sampler.submit(*request)
         parts = sampler.collect(on_early_part=weigh_early)
         for i, part in enumerate(parts):
             if i not in weighed:
@@ -274,12 +273,14 @@ class Algorithm:
         try:
             while self.num_timesteps < total:
                 # The baseline is copied, not read: reading it would run a deferred fit now,
-                # before the sampler, instead of while it waits for its last worker.
+                # while both workers step, instead of on the idle core when the first part
+                # comes back (_sample_weighed).
                 snapshot, baseline = self._get_state(with_baseline=False), copy.copy(self.baseline)
                 before = (sampler.sample_seconds, sampler.env_seconds)
                 try:
                     batch = self._iteration(sampler, logger)
                     diagnostics_seconds = self._record_diagnostics(sampler, logger)
+                    next_request = self._batch_request()
                 except BaseException:
                     self._set_state(snapshot)  # nothing of an unfinished iteration survives
                     self.baseline = baseline
@@ -294,9 +295,13 @@ class Algorithm:
                     self.sampler_calls = dict(sampler.calls)
                     if self.num_timesteps < total:
                         # The workers start on the next batch while this iteration is logged
-                        # and saved (its call is not in sampler_calls until it is complete);
-                        # a run that stops here drops it (Sampler.close).
-                        sampler.submit(*self._batch_request())
+                        # and saved (its call is not in sampler_calls until it is complete).
+                        # A run that stops here drops it (Sampler.close); a callback that
+                        # changes θ or the algorithm's state makes _sample_weighed resubmit.
+                        try:
+                            sampler.submit(*next_request)
+                        except WorkerError:
+                            pass  # the next iteration's submit raises it, with the rollback
                     self.elapsed_seconds = time.perf_counter() - started
                     self._record_common(logger, batch, steps_at_start)
                     # This iteration's time in the sampler, and the workers' mean time in the env.
