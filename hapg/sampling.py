@@ -274,6 +274,7 @@ class Sampler:
         self.critical_env_seconds = 0.0
         self._policy = policy
         self._submitted: _Submitted | None = None
+        self._closed_by = "close() was called"  # why it is closed, for a later submit()
         self._local_env: gym.Env | None = None
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
@@ -296,10 +297,13 @@ class Sampler:
         try:
             status, payload = conn.recv()
         except EOFError:
-            raise WorkerError("a sampler worker exited unexpectedly") from None
+            self.close()
+            self._closed_by = "a sampler worker exited unexpectedly"
+            raise WorkerError(self._closed_by) from None
         if status == "error":
             self.close()
-            raise WorkerError(f"a sampler worker failed:\n{payload}")
+            self._closed_by = f"a sampler worker failed:\n{payload}"
+            raise WorkerError(self._closed_by)
         return payload
 
     def sample(
@@ -368,7 +372,7 @@ class Sampler:
         if self._submitted is not None:
             raise RuntimeError("sampler: a batch is out already; collect it first")
         if self.n_workers > 0 and not self._conns:
-            raise WorkerError("the sampler is closed")
+            raise WorkerError(f"the sampler is closed: {self._closed_by}")
         started = time.perf_counter()
         call = self.calls.get(stream, 0)
         shares = [n_probes // max(self.n_workers, 1)] * max(self.n_workers, 1)
@@ -385,7 +389,8 @@ class Sampler:
                     self._conns[w].send(("sample", shares[w], theta, direction, seeds[w]))
             except OSError:  # a worker died: the others may have started, so stop them all
                 self.close()
-                raise WorkerError("a sampler worker exited unexpectedly") from None
+                self._closed_by = "a sampler worker exited unexpectedly"
+                raise WorkerError(self._closed_by) from None
         self.calls[stream] = call + 1
         self._submitted = _Submitted(
             started,
