@@ -313,31 +313,15 @@ class Sampler:
         direction: NDArray[np.float64] | None = None,
         *,
         stream: int = 0,
-        while_waiting: Callable[[], None] | None = None,
     ) -> Batch:
         """Complete trajectories totalling at least ``n_probes`` env steps.
 
         Trajectories run at ``theta``, or, given ``direction`` v, each at its own θ + a_j v
         with a_j ~ U[0, 1]. ``stream`` keeps separate call counters, so that extra batches
-        (diagnostics, say) do not shift the training's random streams.
-
-        ``while_waiting`` is called once, as soon as one worker has returned while another
-        still runs the last trajectory of its share. A core is idle then, and the caller can
-        use it for work that does not need this batch. Without workers, or if all return at
-        once, it is not called.
+        (diagnostics, say) do not shift the training's random streams. To work on each
+        worker's part while the others still step, use :meth:`sample_parts`.
         """
-        called = False
-
-        def first_early_part(index: int, part: Batch) -> None:
-            nonlocal called
-            if while_waiting is not None and not called:
-                called = True
-                while_waiting()
-
-        parts = self.sample_parts(
-            n_probes, theta, direction, stream=stream, on_early_part=first_early_part
-        )
-        return Batch.concatenate(parts)
+        return Batch.concatenate(self.sample_parts(n_probes, theta, direction, stream=stream))
 
     def sample_parts(
         self,

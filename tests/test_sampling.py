@@ -5,7 +5,6 @@ Everything here is exact: counts, bit-for-bit equalities and closed forms.
 
 from __future__ import annotations
 
-import functools
 import time
 import warnings
 
@@ -287,31 +286,6 @@ def _one_step_shares(env, policy, theta, call: int) -> list[hapg.batch.Batch]:
         ]
         for w in range(2)
     ]
-
-
-def test_while_waiting_runs_once_when_one_worker_is_done_before_the_other():
-    policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
-    theta = policy.get_params()
-    local = make_env(ShortOrLongEnv)
-    uneven = 0
-    with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
-        for k in range(6):
-            called: list[float] = []
-            note = functools.partial(lambda out: out.append(time.perf_counter()), called)
-            batch = s.sample(2, theta, while_waiting=note)
-            returned = time.perf_counter()
-            # The batch is worker 0's share then worker 1's, whatever order they finished in.
-            parts = _one_step_shares(local, policy, theta, call=k)
-            for field in ("obs", "actions", "rewards", "lengths"):
-                np.testing.assert_array_equal(
-                    getattr(batch, field), np.concatenate([getattr(p, field) for p in parts])
-                )
-            assert len(called) <= 1
-            if sorted(batch.lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
-                uneven += 1
-                assert len(called) == 1
-                assert returned - called[0] > 0.03  # it ran while the other worker stepped
-    assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
 
 
 def test_sample_parts_hands_over_the_part_that_comes_back_early():
