@@ -15,6 +15,10 @@ What it measures, for the Gaussian MLP policies of Shen et al. (ICML 2019) -- Sw
   (two forward passes with a graph, two backward passes) and in JAX (two ``jax.vjp``, jit),
   next to ``hapg_terms`` on the same batch;
 * single-observation ``sample`` and ``mode`` next to a PyTorch forward pass of the same net;
+* the linear baseline's ridge fit (``hapg._core.linear_baseline_fit``, one core) on the
+  features of Walker2d's and Humanoid's observations (38 and 700 features) at 500 and 5000
+  rows, against numpy: ``lstsq`` on ΦᵀΦ + λI with the Gram matrix from numpy's BLAS, and the
+  same with the Gram matrix from ``einsum`` (the Python baseline hapg had before);
 * a numpy float64 GEMM rate, as the machine's ceiling.
 
 Before timing, every cell checks that hapg's g and delta agree with every peer's to a relative
@@ -33,6 +37,7 @@ Run (from the repository root, with the ``bench`` extras -- torch and jax -- ins
     python benchmarks/bench_core.py --quick          # no N=50000, fewer repeats
     python benchmarks/bench_core.py --nets swimmer,walker2d --sizes 1,500
     python benchmarks/bench_core.py --nets walker2d --sizes 5000 --only importance
+    python benchmarks/bench_core.py --only baseline
 """
 
 from __future__ import annotations
@@ -1185,6 +1190,100 @@ def report(
         )
 
 
+#: Observation sizes of the baseline-fit cells: Walker2d's and Humanoid's.
+BASELINE_OBS_DIMS = {"walker2d": 17, "humanoid": 348}
+#: Rows of the baseline-fit cells: HAPG's small batch B and large batch N on Table 1's tasks.
+BASELINE_ROWS = (500, 5000)
+#: Targets of the core's fit at Humanoid's 700 features (issue 14), in seconds.
+BASELINE_TARGETS = {500: 10e-3, 5000: 60e-3}
+
+
+@dataclass
+class BaselineResult:
+    net: str
+    rows: int
+    features: int
+    timings: dict[str, Timing]
+    rel_diff: float  # ‖w_hapg − w_numpy‖ / ‖w_numpy‖
+    foreign_load: float
+
+
+def run_baseline_cell(net: str, rows: int, timing: TimingPolicy) -> BaselineResult:
+    """The ridge fit of the linear baseline, hapg's core against numpy, on one random batch
+    (the work does not depend on the values)."""
+    from hapg import _core
+    from hapg.baselines import REG_COEFF, linear_features
+
+    rng = np.random.default_rng(SEED)
+    obs = rng.uniform(-3.0, 3.0, (rows, BASELINE_OBS_DIMS[net]))
+    steps = (np.arange(rows) % TRAJ_LEN).astype(np.int64)
+    targets = rng.standard_normal(rows)
+
+    def numpy_blas() -> FloatArray:
+        phi = linear_features(obs, steps)
+        gram = phi.T @ phi
+        rhs = phi.T @ targets
+        return np.linalg.lstsq(gram + REG_COEFF * np.eye(len(gram)), rhs, rcond=None)[0]
+
+    def numpy_einsum() -> FloatArray:
+        phi = linear_features(obs, steps)
+        gram = np.einsum("ni,nj->ij", phi, phi)
+        rhs = np.einsum("ni,n->i", phi, targets)
+        return np.linalg.lstsq(gram + REG_COEFF * np.eye(len(gram)), rhs, rcond=None)[0]
+
+    def hapg_fit() -> FloatArray | None:
+        return _core.linear_baseline_fit(obs, steps, targets, REG_COEFF)
+
+    w, reference = hapg_fit(), numpy_blas()
+    numpy_einsum()
+    assert w is not None
+    rel = float(np.linalg.norm(w - reference) / np.linalg.norm(reference))
+    with ForeignLoad() as load:
+        timings = time_group(
+            {
+                "hapg": hapg_fit,
+                "numpy (BLAS Gram)": numpy_blas,
+                "numpy (einsum Gram)": numpy_einsum,
+            },
+            timing,
+        )
+    return BaselineResult(net, rows, 2 * obs.shape[1] + 4, timings, rel, load.cores)
+
+
+def report_baseline(cells: list[BaselineResult]) -> list[tuple[str, list[str]]]:
+    print("\n## The linear baseline's ridge fit (hapg: one core)\n")
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "OpenBLAS's default")
+    print(f"numpy's BLAS threads: {threads}; a relative difference is ‖w_hapg − w_numpy‖/‖w_numpy‖")
+    print("(numpy's lstsq drops singular values below ~1e-13 of the largest, so on an")
+    print("ill-conditioned system the two differ by more than rounding; tests/test_sampling.py)\n")
+    rows = []
+    misses = []
+    for c in cells:
+        t = {k: v.median for k, v in c.timings.items()}
+        rows.append(
+            [
+                c.net,
+                str(c.rows),
+                str(c.features),
+                fmt_time(t["hapg"]),
+                fmt_time(t["numpy (BLAS Gram)"]),
+                fmt_time(t["numpy (einsum Gram)"]),
+                f"{t['numpy (BLAS Gram)'] / t['hapg']:.2f}x",
+                f"{c.rel_diff:.1e}",
+                f"{c.foreign_load:.2f}",
+            ]
+        )
+        target = BASELINE_TARGETS.get(c.rows) if c.net == "humanoid" else None
+        if target is not None and t["hapg"] >= target:
+            misses.append(f"{c.rows} rows: {fmt_time(t['hapg'])} (target {fmt_time(target)})")
+    print_table(
+        ["net", "rows", "features", "hapg", "numpy BLAS", "numpy einsum", "BLAS/hapg",
+         "rel. diff", "other load"],
+        rows,
+    )  # fmt: skip
+    return [("baseline fit, Humanoid: 500 rows < 10 ms, 5000 rows < 60 ms", misses)]
+
+
 def parse_list(text: str, allowed: Sequence[str], what: str) -> list[str]:
     items = [s.strip().lower() for s in text.split(",") if s.strip()]
     bad = [s for s in items if s not in allowed]
@@ -1217,9 +1316,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument(
         "--only",
-        choices=["terms", "importance"],
+        choices=["terms", "importance", "baseline"],
         default=None,
-        help="run only the hapg_terms and single-observation cells, or only the IS cells",
+        help="run only the hapg_terms and single-observation cells, only the IS cells, or "
+        "only the baseline-fit cells",
     )
     args = parser.parse_args(argv)
     timing = QUICK if args.quick else FULL
@@ -1236,6 +1336,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"timing: {timing}\n", flush=True)
 
     start = time.perf_counter()
+    if args.only == "baseline":
+        fits = [
+            least_loaded(
+                f"baseline fit {net} {rows} rows",
+                lambda net=net, rows=rows: run_baseline_cell(net, rows, timing),
+                args.retries,
+            )
+            for net in BASELINE_OBS_DIMS
+            for rows in BASELINE_ROWS
+        ]
+        targets = report_baseline(fits)
+        print("\n## Targets\n")
+        for label, misses in targets:
+            print(f"- {label}: {'PASS' if not misses else 'FAIL: ' + ', '.join(misses)}")
+        print(f"\nbenchmark time: {time.perf_counter() - start:.0f} s")
+        return
     terms = args.only != "importance"
     cells = [
         least_loaded(

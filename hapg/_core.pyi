@@ -10,7 +10,10 @@ __all__ = [
     "CategoricalMLP",
     "GaussianMLP",
     "__version__",
+    "linear_baseline_fit",
+    "linear_baseline_predict",
     "num_threads",
+    "reward_to_go",
     "set_caller_only",
     "set_num_threads",
 ]
@@ -23,6 +26,11 @@ _F64 = NDArray[np.float64]
 def set_num_threads(threads: int) -> None: ...
 def num_threads() -> int: ...
 def set_caller_only(on: bool) -> None: ...
+def linear_baseline_fit(
+    obs: _F64, step_index: NDArray[np.int64], targets: _F64, reg_coeff: float, attempts: int = 5
+) -> _F64 | None: ...
+def linear_baseline_predict(obs: _F64, step_index: NDArray[np.int64], weights: _F64) -> _F64: ...
+def reward_to_go(rewards: _F64, lengths: NDArray[np.int64], gamma: float) -> _F64: ...
 
 @final
 class GaussianMLP:

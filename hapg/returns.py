@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from hapg import _core
 from hapg.batch import Batch
 
 PsiKind = Literal["from_start", "reward_to_go"]
@@ -36,13 +37,7 @@ def discounted_returns(batch: Batch, gamma: float, kind: PsiKind) -> NDArray[np.
         raise ValueError(f"gamma: expected a discount in [0, 1], got {gamma!r}")
     if kind not in PSI_KINDS:
         raise ValueError(f"psi: expected one of {PSI_KINDS}, got {kind!r}")
-    to_go = np.empty(batch.n_steps)
-    rewards = batch.rewards
-    for start, length in zip(batch.starts.tolist(), batch.lengths.tolist(), strict=True):
-        running = 0.0
-        for h in range(start + length - 1, start - 1, -1):
-            running = rewards[h] + gamma * running
-            to_go[h] = running
+    to_go = _core.reward_to_go(batch.rewards, batch.lengths, gamma)  # the recursion, in Rust
     if kind == "reward_to_go":
         return to_go
     return to_go * np.power(gamma, batch.step_index.astype(np.float64))

@@ -240,14 +240,18 @@ def rollout(
         ended_by_termination = False
         for h in range(horizon):
             obs_buf[n + h] = obs
-            if (
-                gaussian is not None
-            ):  # the unclipped action goes to the batch, the clipped one to the env
-                env_action = gaussian.sample_into(
-                    obs_buf[n + h], noise_rng, act_buf[n + h], low, high
-                )
-            else:
-                env_action = act_buf[n + h] = policy.sample(obs_buf[n + h], noise_rng)
+            try:
+                if (
+                    gaussian is not None
+                ):  # the unclipped action goes to the batch, the clipped one to the env
+                    env_action = gaussian.sample_into(
+                        obs_buf[n + h], noise_rng, act_buf[n + h], low, high
+                    )
+                else:
+                    env_action = act_buf[n + h] = policy.sample(obs_buf[n + h], noise_rng)
+            except ValueError:
+                _check_observation(obs_buf[n + h], h)  # the policy refuses NaN and inf
+                raise
             t0 = time.perf_counter()
             obs, reward, terminated, truncated, _ = env.step(env_action)
             env_seconds += time.perf_counter() - t0
@@ -270,6 +274,19 @@ def rollout(
     return batch, RolloutStats(env_seconds, time.perf_counter() - started)
 
 
+class NonFiniteObservation(ValueError):
+    """The env returned an observation with NaN or an infinity in it."""
+
+
+def _check_observation(obs: NDArray[np.float64], step: int) -> None:
+    bad = np.flatnonzero(~np.isfinite(obs))
+    if len(bad):
+        raise NonFiniteObservation(
+            f"the env returned an observation that is not finite ({obs[bad[0]]} in its entry "
+            f"{bad[0]}, at step {step} of an episode); the simulation may have become unstable"
+        )
+
+
 def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy) -> None:
     """A worker's loop: build the env once, then answer ``sample`` requests until ``close``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
@@ -289,6 +306,8 @@ def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy)
         _, n_probes, theta, direction, seed_seq = message
         try:
             conn.send(("ok", rollout(made, policy, horizon, n_probes, theta, direction, seed_seq)))
+        except NonFiniteObservation as e:  # the env's doing, not a failure of the worker
+            conn.send(("bad_observation", str(e)))
         except Exception:
             conn.send(("error", traceback.format_exc()))
     made.close()
@@ -381,6 +400,10 @@ class Sampler:
             self.close()
             self._closed_by = f"a sampler worker failed:\n{payload}"
             raise WorkerError(self._closed_by)
+        if status == "bad_observation":
+            self.close()
+            self._closed_by = payload
+            raise NonFiniteObservation(payload)
         return payload
 
     def sample(

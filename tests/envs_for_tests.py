@@ -55,6 +55,17 @@ class NanAfterEnv(RecordingEnv):
         )
 
 
+class NanObsAfterEnv(NanAfterEnv):
+    """As NanAfterEnv, but the observation's second entry turns NaN, not the reward."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = RecordingEnv.step(self, action)
+        self.total_steps += 1
+        if self.total_steps > self.after:
+            obs[1] = np.nan
+        return obs, reward, terminated, truncated, info
+
+
 NAN_ENV_ID = "hapg_tests/NanAfter-v0"
 if NAN_ENV_ID not in gym.registry:
     gym.register(NAN_ENV_ID, entry_point="envs_for_tests:NanAfterEnv", max_episode_steps=5)

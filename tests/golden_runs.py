@@ -3,7 +3,8 @@ to the algorithms leaves HAPG's and REINFORCE's numbers exactly as they were.
 
 ``python tests/golden_runs.py`` rewrites the files; do that only on purpose, for a change that
 is meant to move the bits, and say so in docs/changelog.md. The files were first written on
-commit 8d6d9db, before the family of methods shared one estimator class.
+commit 8d6d9db, before the family of methods shared one estimator class, and rewritten when
+the linear baseline's fit moved into the core (a Cholesky solve in place of numpy's lstsq).
 
 Bits depend on the CPU's kernels (hapg's own FMA kernels on x86-64; matrixmultiply elsewhere)
 and on MuJoCo's version, so each file records both, and the test skips, saying why, on a

@@ -12,8 +12,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from envs_for_tests import RecordingEnv, ShortOrLongEnv
+from numpy.typing import NDArray
 
 import hapg
+import hapg.baselines
+from hapg import _core
 from hapg.baselines import LinearFeatureBaseline, linear_features
 from hapg.batch import Batch
 from hapg.envs import CONTINUOUS_CARTPOLE_ID, ContinuousCartPoleEnv
@@ -120,7 +123,7 @@ def test_linear_features_are_garages():
     np.testing.assert_allclose(phi, expected, rtol=1e-15)
 
 
-def test_a_deferred_baseline_fit_is_the_immediate_fit():
+def test_a_deferred_baseline_fit_is_the_immediate_fit(monkeypatch):
     rng = np.random.default_rng(2)
     batch = Batch(
         obs=rng.standard_normal((30, 3)),
@@ -137,11 +140,137 @@ def test_a_deferred_baseline_fit_is_the_immediate_fit():
     np.testing.assert_array_equal(later.predict(batch), now.predict(batch))
     assert later._deferred is None
     # A fit whose every regularisation fails keeps the previous weights (garage's rule), and
-    # a deferred fit counts as previous.
-    later = LinearFeatureBaseline()
+    # a deferred fit counts as previous; the failure is reported once.
+    reports: list[str] = []
+    later = LinearFeatureBaseline(report=reports.append)
     later.defer_fit(batch, targets)
-    later.fit(batch, np.full(30, np.nan))
+    singular = _singular_system()
+    # A batch's step indices follow from its lengths, so the singular rows are handed to the
+    # core in place of this batch's.
+    other = Batch(np.zeros((16, 3)), np.zeros((16, 1)), np.zeros(16), np.array([16]),
+                  np.array([False]))  # fmt: skip
+    core_args = hapg.baselines._core_args
+    monkeypatch.setattr(
+        hapg.baselines, "_core_args", lambda b: singular[:2] if b is other else core_args(b)
+    )
+    for _ in range(2):
+        later.fit(other, singular[2])
     np.testing.assert_array_equal(later.weights, now.weights)
+    assert later.failed_fits == 2
+    assert len(reports) == 1 and "failed at every λ from 1e-05 to 0.1" in reports[0]
+
+
+def _singular_system() -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """16 rows whose features are zero but for t = 2³³ at every row (h = 100·2³³), and the
+    bias: the columns t, t², t³ are proportional, and in floating point ΦᵀΦ + λI has the
+    pivot (2¹³⁶ + λ) − (2⁶⁸)² = 0 exactly for every λ below 2¹³⁶·ε, so every λ fails."""
+    n = 16
+    return np.zeros((n, 1)), np.full(n, 100 * 2**33, dtype=np.int64), np.ones(n)
+
+
+def test_a_system_singular_at_every_regularisation_has_no_fit():
+    obs, steps, targets = _singular_system()
+    assert _core.linear_baseline_fit(obs, steps, targets, 1e-5) is None
+    # four rows: the dual form (fewer rows than the 6 features) fails the same way
+    assert _core.linear_baseline_fit(obs[:4], steps[:4], targets[:4], 1e-5) is None
+    # a λ above the pivot's rounding succeeds
+    assert _core.linear_baseline_fit(obs, steps, targets, 2.0**90) is not None
+
+
+def _ridge_reference(phi: NDArray[np.float64], y: NDArray[np.float64], lam: float):
+    """The ridge solution as the least-squares solution of [Φ; √λ I] w ≈ [y; 0] by numpy's SVD
+    solver: its condition number is the square root of the normal equations' one."""
+    f = phi.shape[1]
+    stacked = np.vstack([phi, np.sqrt(lam) * np.eye(f)])
+    return np.linalg.lstsq(stacked, np.concatenate([y, np.zeros(f)]), rcond=None)[0]
+
+
+@pytest.mark.parametrize(
+    ("n", "obs_dim", "obs_range", "max_step"),
+    [(300, 20, 1.0, 100), (2400, 348, 3.0, 200), (30, 20, 1.0, 100), (500, 348, 3.0, 200)],
+)
+def test_the_core_ridge_fit_matches_numpy(n, obs_dim, obs_range, max_step):
+    """The weights against numpy on the same system, within the error of a solve.
+
+    A backward-stable solve of A w = b has a relative error of about κ(A)·ε (the worst-case
+    bound carries a further factor c·n, which is rarely attained: Higham, Accuracy and
+    Stability of Numerical Algorithms, §1.6 and §10.1). The core and the reference each make
+    one, so they may differ by 2κε. With more rows than features (the first two systems) the
+    reference is today's fit, numpy's lstsq on ΦᵀΦ + λI; the first is well-conditioned
+    (κε ≈ 10⁻¹¹), and there the two agree to 1e-10 relative. With fewer rows than features,
+    ΦᵀΦ + λI has eigenvalues λ (κ ~ 10¹¹, so lstsq is only good to 10⁻⁶ there) and the core
+    solves the dual form ΦΦᵀ + λI: it is checked against the ridge solution as a stacked
+    least-squares problem, whose κ is the square root of the normal equations'.
+    """
+    rng = np.random.default_rng(n + obs_dim)
+    obs = rng.uniform(-obs_range, obs_range, (n, obs_dim))
+    steps = rng.integers(0, max_step, n).astype(np.int64)
+    y = rng.standard_normal(n)
+    lam, eps = 1e-5, np.finfo(float).eps
+    phi = linear_features(obs, steps)
+    f = phi.shape[1]
+    w = _core.linear_baseline_fit(obs, steps, y, lam)
+    assert w is not None
+    if n > f:
+        gram = phi.T @ phi + lam * np.eye(f)
+        tolerance = 2 * np.linalg.cond(gram) * eps
+        if n == 300:
+            assert tolerance < 1e-10
+        today = np.linalg.lstsq(gram, phi.T @ y, rcond=None)[0]
+        assert np.linalg.norm(w - today) <= tolerance * np.linalg.norm(today)
+    else:
+        tolerance = 2 * np.linalg.cond(phi @ phi.T + lam * np.eye(n)) * eps
+        reference = _ridge_reference(phi, y, lam)
+        assert np.linalg.norm(w - reference) <= tolerance * np.linalg.norm(reference)
+
+
+def test_the_core_prediction_is_the_features_times_the_weights():
+    rng = np.random.default_rng(5)
+    obs = rng.uniform(-15.0, 15.0, (400, 7))  # some entries clipped
+    steps = rng.integers(0, 500, 400).astype(np.int64)
+    w = rng.standard_normal(18)
+    phi = linear_features(obs, steps)
+    # |fl(Σ x_i) − Σ x_i| ≤ (n − 1)·ε·Σ|x_i| for any order of summation
+    bound = (len(w) - 1) * np.finfo(float).eps * (np.abs(phi) @ np.abs(w))
+    got = _core.linear_baseline_predict(obs, steps, w)
+    assert np.all(np.abs(got - phi @ w) <= bound)
+
+
+def test_the_core_baseline_refuses_bad_input_by_name():
+    obs, steps, w = np.zeros((3, 2)), np.arange(3, dtype=np.int64), np.zeros(8)
+    bad = obs.copy()
+    bad[1, 1] = np.inf
+    with pytest.raises(ValueError, match="obs: entries must be finite"):
+        _core.linear_baseline_predict(bad, steps, w)
+    with pytest.raises(ValueError, match="obs: entries must be finite"):
+        _core.linear_baseline_fit(bad, steps, np.zeros(3), 1e-5)
+    with pytest.raises(ValueError, match="targets: entries must be finite"):
+        _core.linear_baseline_fit(obs, steps, np.array([0.0, np.nan, 0.0]), 1e-5)
+    with pytest.raises(ValueError, match=r"weights: expected shape \(8,\)"):
+        _core.linear_baseline_predict(obs, steps, np.zeros(7))
+    with pytest.raises(ValueError, match="obs: expected shape"):
+        _core.linear_baseline_predict(obs[:2], steps, w)
+    with pytest.raises(ValueError, match="reg_coeff"):
+        _core.linear_baseline_fit(obs, steps, np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="step_index"):
+        _core.linear_baseline_predict(obs, -steps - 1, w)
+
+
+def test_the_core_reward_to_go_has_the_bits_of_the_python_recursion():
+    rng = np.random.default_rng(3)
+    lengths = np.array([1, 17, 500, 3], dtype=np.int64)
+    rewards = rng.standard_normal(lengths.sum()) * 10.0
+    expected = np.empty_like(rewards)
+    start = 0
+    for length in lengths:
+        running = 0.0
+        for h in range(start + length - 1, start - 1, -1):
+            running = rewards[h] + 0.99 * running
+            expected[h] = running
+        start += length
+    np.testing.assert_array_equal(_core.reward_to_go(rewards, lengths, 0.99), expected)
+    with pytest.raises(ValueError, match="lengths"):
+        _core.reward_to_go(rewards, lengths + 1, 0.99)
 
 
 def test_linear_baseline_is_zero_until_fitted_then_fits_a_linear_target():

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from envs_for_tests import NAN_ENV_ID, NanAfterEnv
+from envs_for_tests import NAN_ENV_ID, NanAfterEnv, NanObsAfterEnv
 
 import hapg
 from hapg.baselines import LinearFeatureBaseline
@@ -320,6 +320,37 @@ def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(
     assert meta["iteration"] == bad_iteration
     assert meta["num_timesteps"] == 100 * bad_iteration
     assert meta["sampler_calls"] == {"0": bad_iteration}
+
+
+@pytest.mark.parametrize(("workers", "bad_iteration"), [(0, 3), (2, 6)])
+def test_non_finite_observation_stops_with_the_iteration_and_keeps_the_checkpoint(
+    tmp_path, monkeypatch, workers, bad_iteration
+):
+    # As above, but the observations turn NaN (the rewards stay finite).
+    monkeypatch.setattr(
+        hapg.algos.base, "Sampler", lambda env, *args, **kw: Sampler(NanObsAfterEnv, *args, **kw)
+    )
+    run = hapg.REINFORCE(
+        NAN_ENV_ID, seed=0, verbose=0, workers=workers, batch_size=100, checkpoint_every=1,
+        baseline="linear", run_dir=tmp_path / "run",
+    )  # fmt: skip
+    with pytest.raises(
+        hapg.TrainingError,
+        match=rf"iteration {bad_iteration}: the env returned an observation that is not "
+        r"finite \(nan in its entry 1, at step 1 of an episode\)",
+    ):
+        run.learn(10_000)
+    _, meta = load_checkpoint(tmp_path / "run")
+    assert meta["iteration"] == bad_iteration
+
+
+def test_the_baseline_names_a_non_finite_observation():
+    run = hapg.REINFORCE(NAN_ENV_ID, seed=0, verbose=0, batch_size=100, baseline="linear")
+    part = Batch(np.array([[0.0, 1.0], [np.inf, 0.0]]), np.zeros((2, 1)), np.zeros(2),
+                 np.array([2]), np.array([False]))  # fmt: skip
+    with pytest.raises(hapg.TrainingError, match=r"iteration 0: a sampled observation is not "
+                       r"finite \(inf in its entry 0\)"):  # fmt: skip
+        run._weigh_part(part)
 
 
 def test_learns_on_the_continuous_cartpole():

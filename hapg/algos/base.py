@@ -39,6 +39,7 @@ from hapg.presets import make_config, task_name
 from hapg.returns import center_and_scale, discounted_returns
 from hapg.sampling import (
     EnvSource,
+    NonFiniteObservation,
     Sampler,
     WorkerError,
     describe_env,
@@ -163,7 +164,9 @@ class Algorithm:
         self.env_info = describe_env(probe, config.horizon)
         probe.close()
         self.policy: Policy = self._make_policy()
-        self.baseline = LinearFeatureBaseline() if config.baseline == "linear" else None
+        self.baseline = (
+            LinearFeatureBaseline(report=self._print) if config.baseline == "linear" else None
+        )
         self.num_timesteps = 0  # system probes so far
         self.iteration = 0
         self.elapsed_seconds = 0.0
@@ -220,13 +223,30 @@ class Algorithm:
         """
         returns = discounted_returns(part, self.config.gamma, self.config.psi)  # type: ignore[arg-type]
         self._check_finite("return", returns)
+        # The baseline checks the observations first (a NaN there also spoils the actions,
+        # and the observation is the cause to name).
+        predicted = None if self.baseline is None else self._predict_baseline(part)
         if part.actions.dtype == np.float64 and not np.all(np.isfinite(part.actions)):
             # θ grew so large that the policy's actions overflowed
             raise TrainingError(f"iteration {self.iteration}: a sampled action is not finite")
-        if self.baseline is None:
+        if predicted is None:
             return Weighed(part, returns, returns, np.zeros_like(returns))
-        predicted = self.baseline.predict(part)
         return Weighed(part, returns - predicted, returns, predicted)
+
+    def _predict_baseline(self, part: Batch) -> NDArray[np.float64]:
+        assert self.baseline is not None
+        try:
+            return self.baseline.predict(part)
+        except ValueError:
+            obs = part.obs.reshape(part.n_steps, -1)
+            rows, cols = np.nonzero(~np.isfinite(obs))
+            if len(rows) == 0:
+                raise
+            raise TrainingError(
+                f"iteration {self.iteration}: a sampled observation is not finite "
+                f"({obs[rows[0], cols[0]]} in its entry {cols[0]}); the linear baseline needs "
+                "finite observations (the simulation may have become unstable)"
+            ) from None
 
     def _sample_weighed(
         self,
@@ -277,7 +297,10 @@ class Algorithm:
             sampler.discard()  # a callback changed what this iteration samples
         if not sampler.busy:
             sampler.submit(*request)
-        parts = sampler.collect(on_early_part=weigh_early)
+        try:
+            parts = sampler.collect(on_early_part=weigh_early)
+        except NonFiniteObservation as e:
+            raise TrainingError(f"iteration {self.iteration}: {e}") from None
         for i, part in enumerate(parts):
             if i not in weighed:
                 weigh(i, part)

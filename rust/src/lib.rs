@@ -6,10 +6,14 @@
 //! - [`policy`]: the Gaussian and categorical heads;
 //! - [`batch`]: a policy and its checked, batched calls;
 //! - [`importance`]: the importance-weighted correction of the variance-reduced family;
+//! - [`baseline`]: the linear feature baseline's features, ridge fit and predictions, and Ψ's
+//!   discounted sums;
+//! - `ridge`: the baseline fit's packed SYRK and blocked Cholesky;
 //! - [`parallel`]: the thread pool and the fixed chunking that keeps results bitwise stable.
 #![deny(missing_docs)]
 
 pub mod activation;
+pub mod baseline;
 pub mod batch;
 pub mod error;
 mod gemm;
@@ -19,6 +23,7 @@ pub mod parallel;
 pub mod policy;
 #[cfg(feature = "python")]
 mod python;
+mod ridge;
 
 pub use batch::{CategoricalPolicy, GaussianPolicy, Policy};
 pub use error::{Error, Result};

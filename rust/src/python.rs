@@ -704,6 +704,109 @@ fn num_threads() -> usize {
     crate::parallel::num_threads()
 }
 
+/// A 1-d int64 array argument, copied out.
+fn int64_vector_arg(arg: &'static str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<i64>> {
+    let (array, shape) = array_arg::<i64>(arg, "int64", obj)?;
+    if shape.len() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a 1-d array, got shape {}",
+            crate::error::shape_str(&shape)
+        )));
+    }
+    let ro = readonly(arg, &array)?;
+    let values = c_order(&ro).into_owned();
+    Ok(values)
+}
+
+/// Checks that `shape` is 1-d, naming `arg`.
+fn check_vector(arg: &str, shape: &[usize]) -> PyResult<()> {
+    if shape.len() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a 1-d array, got shape {}",
+            crate::error::shape_str(shape)
+        )));
+    }
+    Ok(())
+}
+
+/// Runs `f` on the steps of `obs` (N, obs_dim) and `step_index` (N,).
+fn with_steps<R>(
+    obs: &Bound<'_, PyAny>,
+    step_index: &Bound<'_, PyAny>,
+    f: impl FnOnce(crate::baseline::Steps<'_>) -> PyResult<R>,
+) -> PyResult<R> {
+    let steps = int64_vector_arg("step_index", step_index)?;
+    with_f64!("obs", obs, |o| {
+        if o.shape.len() != 2 || o.shape[0] != steps.len() {
+            return Err(PyValueError::new_err(format!(
+                "obs: expected shape ({}, obs_dim) to match step_index, got {}",
+                steps.len(),
+                crate::error::shape_str(&o.shape)
+            )));
+        }
+        f(crate::baseline::Steps {
+            obs: &o.data,
+            obs_dim: o.shape[1],
+            step_index: &steps,
+        })
+    })
+}
+
+/// The linear baseline's ridge weights for the features of `obs` and `step_index`, fitted to
+/// `targets` (see hapg/baselines.py), or None when the system is singular at every λ tried:
+/// `reg_coeff`, then ten times as much, `attempts` values in all. One core, without the GIL.
+#[pyfunction]
+#[pyo3(signature = (obs, step_index, targets, reg_coeff, attempts = 5))]
+fn linear_baseline_fit<'py>(
+    py: Python<'py>,
+    obs: &Bound<'py, PyAny>,
+    step_index: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
+    reg_coeff: f64,
+    attempts: usize,
+) -> PyResult<Option<Bound<'py, PyArray1<f64>>>> {
+    with_steps(obs, step_index, |steps| {
+        with_f64!("targets", targets, |t| {
+            check_vector("targets", &t.shape)?;
+            let w = py.detach(|| crate::baseline::fit(&steps, &t.data, reg_coeff, attempts))?;
+            Ok(w.map(|w| w.into_pyarray(py)))
+        })
+    })
+}
+
+/// φ(s_h, h)·w for every row of `obs` and `step_index`, shape (N,).
+#[pyfunction]
+fn linear_baseline_predict<'py>(
+    py: Python<'py>,
+    obs: &Bound<'py, PyAny>,
+    step_index: &Bound<'py, PyAny>,
+    weights: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    with_steps(obs, step_index, |steps| {
+        with_f64!("weights", weights, |w| {
+            check_vector("weights", &w.shape)?;
+            let b = py.detach(|| crate::baseline::predict(&steps, &w.data))?;
+            Ok(b.into_pyarray(py))
+        })
+    })
+}
+
+/// Σ_{i≥h} γ^{i−h} r_i within each trajectory of `lengths`, shape (N,).
+#[pyfunction]
+fn reward_to_go<'py>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    lengths: &Bound<'py, PyAny>,
+    gamma: f64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let lengths = lengths_arg(lengths)?;
+    with_f64!("rewards", rewards, |r| {
+        check_vector("rewards", &r.shape)?;
+        let g = crate::baseline::reward_to_go(&r.data, &lengths, gamma)?;
+        Ok(g.into_pyarray(py))
+    })
+}
+
 /// The Rust core of hapg.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -714,5 +817,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(set_caller_only, m)?)?;
+    m.add_function(wrap_pyfunction!(linear_baseline_fit, m)?)?;
+    m.add_function(wrap_pyfunction!(linear_baseline_predict, m)?)?;
+    m.add_function(wrap_pyfunction!(reward_to_go, m)?)?;
     Ok(())
 }

@@ -1,0 +1,523 @@
+//! The least-squares algebra of the linear baseline's ridge fit: the upper triangle of
+//! `C ± XᵀX` (a packed SYRK), and a blocked Cholesky factorization `A = UᵀU` with its two
+//! triangular solves.
+//!
+//! Everything here runs on one core, without threads: a study runs two jobs on two cores, and
+//! each job fits its baseline in its own main process (python.rs releases the GIL around it).
+//!
+//! Cost, for `X` of `k` rows (samples) and `n` columns (features): the SYRK makes `n²k/2`
+//! fused multiply-adds, the Cholesky `n³/6`. For Humanoid's 700 features and 5000 rows that
+//! is 1.2·10⁹ and 5.7·10⁷; the SYRK's kernel keeps a tile of `C` in registers while it reads
+//! packed panels of `X` from the L1 and L2 caches, so it runs near the core's FMA peak.
+//!
+//! Bits: every entry of `XᵀX` is a sum over the rows in blocks of [`KC`], each block a chain
+//! of fused multiply-adds from zero in increasing row order, added to the entry. The AVX2
+//! kernel and the scalar one (`f64::mul_add`, the same fused operation) make that same
+//! sequence of roundings, so the result does not depend on the CPU's vector width, nor on
+//! anything but the inputs.
+
+/// Rows of `C` per register tile: two AVX2 vectors.
+const MR: usize = 8;
+/// Columns of `C` per register tile. An 8 × 6 tile is 12 accumulators, which with the two row
+/// vectors and one broadcast column take 15 of the 16 AVX2 registers: more than the 8 chains
+/// two FMA pipes of latency 4 need in flight, so a late load does not stall them. (8 × 4
+/// tiles, exactly 8 chains, ran at 18 GFLOP/s, and 12 × 4, which spills one accumulator, no
+/// faster; `cargo test --release ridge::timing -- --ignored --nocapture`.)
+const NR: usize = 6;
+/// Rows of `X` per packed block: a panel (`KC × MR` values, 16 KiB) stays in L1 while the
+/// kernel sweeps it.
+pub(crate) const KC: usize = 256;
+/// Rows of `C` per pass over the packed block: the `MC / MR` panels they read (192 KiB) stay
+/// in L2 while every column of `C` goes past them.
+const MC: usize = 96;
+
+/// Whether the AVX2 kernel runs on this CPU.
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `C[i, j] ±= Σ_k X[k, i] X[k, j]` for `i ≤ j < n`, subtracting when `subtract`.
+///
+/// `C` is column-major with leading dimension `ldc`; entries below its diagonal are neither
+/// read nor written. `X` has `rows` rows of `n` values, which `fill_row(k, row)` writes into
+/// `row` when the SYRK asks for row `k` (each row is asked for once, in increasing order).
+pub(crate) fn syrk_upper(
+    c: &mut [f64],
+    ldc: usize,
+    n: usize,
+    rows: usize,
+    subtract: bool,
+    fill_row: impl FnMut(usize, &mut [f64]),
+) {
+    syrk_upper_with(has_fma(), c, ldc, n, rows, subtract, fill_row);
+}
+
+/// [`syrk_upper`] with the AVX2 kernel (`simd`, which the CPU must support) or the scalar one.
+fn syrk_upper_with(
+    simd: bool,
+    c: &mut [f64],
+    ldc: usize,
+    n: usize,
+    rows: usize,
+    subtract: bool,
+    mut fill_row: impl FnMut(usize, &mut [f64]),
+) {
+    assert!(
+        !simd || has_fma(),
+        "syrk: the AVX2 kernel needs AVX2 and FMA"
+    );
+    assert!(
+        ldc >= n && (n == 0 || c.len() >= (n - 1) * ldc + n),
+        "syrk: C is too small"
+    );
+    if n == 0 || rows == 0 {
+        return;
+    }
+    // X's rows are packed twice per block: in panels of MR columns for the tiles' rows and
+    // of NR columns for their columns. Panel p of width W holds X[k0 + k, p·W + r] at
+    // (p·kc + k)·W + r, with zeros past column n.
+    let width = n.div_ceil(MR) * MR;
+    let width_b = n.div_ceil(NR) * NR;
+    let block_rows = KC.min(rows);
+    let mut packed_a = vec![0.0; width * block_rows];
+    let mut packed_b = vec![0.0; width_b * block_rows];
+    let mut row = vec![0.0; width.max(width_b)]; // past n: zeros, the padding
+    let mut tile = [0.0; MR * NR];
+    for k0 in (0..rows).step_by(KC) {
+        let kc = KC.min(rows - k0);
+        for k in 0..kc {
+            fill_row(k0 + k, &mut row[..n]);
+            for (p, values) in row[..width].chunks_exact(MR).enumerate() {
+                packed_a[(p * kc + k) * MR..][..MR].copy_from_slice(values);
+            }
+            for (p, values) in row[..width_b].chunks_exact(NR).enumerate() {
+                packed_b[(p * kc + k) * NR..][..NR].copy_from_slice(values);
+            }
+        }
+        for i_block in (0..n).step_by(MC) {
+            let i_end = (i_block + MC).min(n);
+            // Column tiles with an entry on or above the diagonal for some row of the block.
+            for j0 in (i_block / NR * NR..n).step_by(NR) {
+                let b = &packed_b[(j0 / NR) * kc * NR..][..kc * NR];
+                for i0 in (i_block..i_end.min(j0 + NR)).step_by(MR) {
+                    let a = &packed_a[(i0 / MR) * kc * MR..][..kc * MR];
+                    if simd {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: AVX2 and FMA were checked; `a` and `b` hold kc·MR and kc·NR
+                        // values.
+                        unsafe {
+                            avx2::kernel(kc, a, b, &mut tile)
+                        };
+                    } else {
+                        scalar_kernel(kc, a, b, &mut tile);
+                    }
+                    add_tile(c, ldc, n, i0, j0, &tile, subtract);
+                }
+            }
+        }
+    }
+}
+
+/// Adds (or subtracts) a tile's entries on or above the diagonal and inside `n × n` to `C`.
+fn add_tile(
+    c: &mut [f64],
+    ldc: usize,
+    n: usize,
+    i0: usize,
+    j0: usize,
+    tile: &[f64; MR * NR],
+    subtract: bool,
+) {
+    for (j, sums) in tile.chunks_exact(MR).enumerate() {
+        let col = j0 + j;
+        if col >= n {
+            break;
+        }
+        let last = (col + 1).min(n); // rows i0..last of this column are on or above the diagonal
+        for (i, sum) in (i0..last).zip(sums) {
+            let entry = &mut c[i + col * ldc];
+            *entry = if subtract { *entry - sum } else { *entry + sum };
+        }
+    }
+}
+
+/// The register tile without SIMD, for CPUs without AVX2 and FMA: the same fused chain.
+fn scalar_kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64; MR * NR]) {
+    tile.fill(0.0);
+    for k in 0..kc {
+        let (a_k, b_k) = (&a[k * MR..][..MR], &b[k * NR..][..NR]);
+        for (sums, b_kj) in tile.chunks_exact_mut(MR).zip(b_k) {
+            for (s, a_ki) in sums.iter_mut().zip(a_k) {
+                *s = a_ki.mul_add(*b_kj, *s);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{MR, NR};
+    use std::arch::x86_64::*;
+
+    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·NR + j]`: an 8 × 6 tile in 12 registers.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64; MR * NR]) {
+        assert!(a.len() >= kc * MR && b.len() >= kc * NR);
+        let (a, b) = (a.as_ptr(), b.as_ptr());
+        let mut acc = [[_mm256_setzero_pd(); 2]; NR];
+        for k in 0..kc {
+            let a0 = _mm256_loadu_pd(a.add(k * MR));
+            let a1 = _mm256_loadu_pd(a.add(k * MR + 4));
+            for (j, sums) in acc.iter_mut().enumerate() {
+                let b_kj = _mm256_broadcast_sd(&*b.add(k * NR + j));
+                sums[0] = _mm256_fmadd_pd(a0, b_kj, sums[0]);
+                sums[1] = _mm256_fmadd_pd(a1, b_kj, sums[1]);
+            }
+        }
+        let out = tile.as_mut_ptr();
+        for (j, sums) in acc.iter().enumerate() {
+            _mm256_storeu_pd(out.add(j * MR), sums[0]);
+            _mm256_storeu_pd(out.add(j * MR + 4), sums[1]);
+        }
+    }
+}
+
+/// Σ x_i y_i in four interleaved fused chains (so that the loop runs on vector lanes), then
+/// the remainder, in a fixed order.
+#[inline(always)]
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut sums = [0.0f64; 4];
+    let (xs, ys) = (x.chunks_exact(4), y.chunks_exact(4));
+    let tail: f64 = xs
+        .remainder()
+        .iter()
+        .zip(ys.remainder())
+        .fold(0.0, |s, (a, b)| a.mul_add(*b, s));
+    for (a, b) in xs.zip(ys) {
+        for l in 0..4 {
+            sums[l] = a[l].mul_add(b[l], sums[l]);
+        }
+    }
+    (sums[0] + sums[1]) + (sums[2] + sums[3]) + tail
+}
+
+/// Columns per block of [`cholesky_upper`]: the panel solves cost `n²·NB/2` multiply-adds (on
+/// vector lanes, along rows), the SYRK updates, near the kernel's peak, take the rest.
+const NB: usize = 64;
+
+/// Factors the symmetric matrix held in the upper triangle of `a` (column-major `n × n`) as
+/// `UᵀU` with `U` upper triangular, in place; the entries below the diagonal are not used.
+///
+/// Returns false, leaving `a` part-factored, as soon as a pivot is not positive and finite:
+/// the matrix is not numerically positive definite.
+pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
+    assert!(a.len() >= n * n, "cholesky: the matrix is too small");
+    #[cfg(target_arch = "x86_64")]
+    if has_fma() {
+        // SAFETY: AVX2 and FMA were detected just above.
+        return unsafe { cholesky_upper_fma(a, n) };
+    }
+    cholesky_blocks(a, n)
+}
+
+/// [`cholesky_blocks`] compiled for AVX2 and FMA: the same operations, `mul_add` as one
+/// instruction and the dot products on vector lanes.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn cholesky_upper_fma(a: &mut [f64], n: usize) -> bool {
+    cholesky_blocks(a, n)
+}
+
+/// Right-looking blocked Cholesky: for each block of [`NB`] columns, the diagonal block of `U`
+/// (by dot products), the panel `U₁₂ = U₁₁⁻ᵀ A₁₂` to its right, and then the trailing matrix
+/// less `U₁₂ᵀU₁₂` by [`syrk_upper`].
+#[inline(always)]
+fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
+    let mut panel: Vec<f64> = Vec::new();
+    for kb in (0..n).step_by(NB) {
+        let nb = NB.min(n - kb);
+        let block_end = kb + nb;
+        // The diagonal block: U[i, j] = (A[i, j] − Σ_{kb ≤ l < i} U[l, i] U[l, j]) / U[i, i]
+        // and U[j, j] = sqrt(A[j, j] − Σ_{kb ≤ l < j} U[l, j]²). Rows above kb were subtracted
+        // by the earlier blocks' updates.
+        for j in kb..block_end {
+            for i in kb..j {
+                let s = dot(&a[kb + i * n..i + i * n], &a[kb + j * n..i + j * n]);
+                a[i + j * n] = (a[i + j * n] - s) / a[i + i * n];
+            }
+            let column = &a[kb + j * n..j + j * n];
+            let pivot = a[j + j * n] - dot(column, column);
+            if !(pivot > 0.0 && pivot.is_finite()) {
+                return false;
+            }
+            a[j + j * n] = pivot.sqrt();
+        }
+        let rest = n - block_end;
+        if rest == 0 {
+            break;
+        }
+        // The panel, row-major (the block's rows l, the columns right of it), so that the
+        // substitution runs along contiguous rows and the update reads it while writing the
+        // trailing matrix of the same buffer: row_i = (A₁₂ row_i − Σ_{l<i} U[l, i] row_l) / U[i, i].
+        panel.clear();
+        let src: &[f64] = a;
+        panel.extend((kb..block_end).flat_map(|l| (block_end..n).map(move |j| src[l + j * n])));
+        for i in 0..nb {
+            let (done, this) = panel.split_at_mut(i * rest);
+            let this = &mut this[..rest];
+            for (l, row_l) in done.chunks_exact(rest).enumerate() {
+                let u_li = a[kb + l + (kb + i) * n];
+                for (x, y) in this.iter_mut().zip(row_l) {
+                    *x = (-u_li).mul_add(*y, *x);
+                }
+            }
+            let pivot = a[kb + i + (kb + i) * n];
+            this.iter_mut().for_each(|x| *x /= pivot);
+        }
+        for (l, row) in panel.chunks_exact(rest).enumerate() {
+            for (j, x) in row.iter().enumerate() {
+                a[kb + l + (block_end + j) * n] = *x;
+            }
+        }
+        let trailing = &mut a[block_end + block_end * n..];
+        syrk_upper(trailing, n, rest, nb, true, |l, row| {
+            row.copy_from_slice(&panel[l * rest..(l + 1) * rest]);
+        });
+    }
+    true
+}
+
+/// Solves `UᵀU x = b` in place, given the factor of [`cholesky_upper`].
+pub(crate) fn cholesky_solve(u: &[f64], n: usize, x: &mut [f64]) {
+    assert!(
+        u.len() >= n * n && x.len() == n,
+        "cholesky_solve: shapes do not match"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if has_fma() {
+        // SAFETY: AVX2 and FMA were detected just above.
+        return unsafe { substitutions_fma(u, n, x) };
+    }
+    substitutions(u, n, x)
+}
+
+/// [`substitutions`] compiled for AVX2 and FMA (the same operations).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn substitutions_fma(u: &[f64], n: usize, x: &mut [f64]) {
+    substitutions(u, n, x)
+}
+
+/// `Uᵀz = b`, then `Ux = z`.
+#[inline(always)]
+fn substitutions(u: &[f64], n: usize, x: &mut [f64]) {
+    // Uᵀ z = b, forward: z_i = (b_i − Σ_{l<i} U[l, i] z_l) / U[i, i].
+    for i in 0..n {
+        let s = dot(&u[i * n..i * n + i], &x[..i]);
+        x[i] = (x[i] - s) / u[i + i * n];
+    }
+    // U x = z, backward, a column at a time: x_i = z_i / U[i, i], then z_l −= U[l, i] x_i.
+    for i in (0..n).rev() {
+        x[i] /= u[i + i * n];
+        let xi = x[i];
+        for (z, u_li) in x[..i].iter_mut().zip(&u[i * n..i * n + i]) {
+            *z = (-u_li).mul_add(xi, *z);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values in [-1, 1) with full mantissas (xorshift), so that a change in the order of
+    /// roundings shows in the bits.
+    fn values(len: usize, seed: u64) -> Vec<f64> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+            })
+            .collect()
+    }
+
+    /// The definition the SYRK follows: per entry, per block of KC rows, a fused chain from
+    /// zero, added to (or subtracted from) the entry.
+    fn reference(c: &mut [f64], ldc: usize, n: usize, x: &[f64], rows: usize, subtract: bool) {
+        for k0 in (0..rows).step_by(KC) {
+            for j in 0..n {
+                for i in 0..=j {
+                    let mut sum = 0.0f64;
+                    for k in k0..(k0 + KC).min(rows) {
+                        sum = x[k * n + i].mul_add(x[k * n + j], sum);
+                    }
+                    let e = &mut c[i + j * ldc];
+                    *e = if subtract { *e - sum } else { *e + sum };
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn syrk_has_the_bits_of_its_definition_on_both_kernels() {
+        for &(n, rows) in &[
+            (1, 1),
+            (3, 2),
+            (7, 300),
+            (8, 256),
+            (13, 257),
+            (37, 513),
+            (100, 40),
+        ] {
+            let x = values(rows * n, (n * 1000 + rows) as u64);
+            let ldc = n + 3;
+            for subtract in [false, true] {
+                let start = values(ldc * n, 7);
+                let mut expected = start.clone();
+                reference(&mut expected, ldc, n, &x, rows, subtract);
+                let kernels: &[bool] = if has_fma() { &[false, true] } else { &[false] };
+                for &simd in kernels {
+                    let mut c = start.clone();
+                    syrk_upper_with(simd, &mut c, ldc, n, rows, subtract, |k, row| {
+                        row.copy_from_slice(&x[k * n..(k + 1) * n])
+                    });
+                    // Every entry: the upper triangle as defined, the rest untouched.
+                    for (i, (got, want)) in c.iter().zip(&expected).enumerate() {
+                        assert_eq!(
+                            got.to_bits(),
+                            want.to_bits(),
+                            "n={n} rows={rows} simd={simd} entry {i}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// A = BᵀB/m + I for a random B: symmetric, eigenvalues in [1, (1 + sqrt(n/m))²].
+    fn spd(n: usize, seed: u64) -> Vec<f64> {
+        let m = 2 * n + 3;
+        let b = values(m * n, seed);
+        let mut a = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                let s: f64 = (0..m).map(|k| b[k * n + i] * b[k * n + j]).sum();
+                a[i + j * n] = s / m as f64 + if i == j { 1.0 } else { 0.0 };
+            }
+        }
+        a
+    }
+
+    #[test]
+    fn cholesky_factors_and_solves_within_rounding() {
+        for &n in &[1, 2, 5, 63, 64, 65, 130, 201] {
+            let a = spd(n, n as u64);
+            let mut u = a.clone();
+            assert!(cholesky_upper(&mut u, n));
+            // ‖UᵀU − A‖ ≤ c·n·ε‖A‖ entrywise for the backward error of Cholesky (Higham,
+            // Accuracy and Stability, Thm 10.3: (n+1)u|Uᵀ||U|, and |Uᵀ||U| ≤ n‖A‖ here
+            // up to the ≤ 3 eigenvalue spread); 4n·ε leaves room for that spread.
+            let tol = 4.0 * n as f64 * f64::EPSILON * 3.0;
+            for i in 0..n {
+                for j in i..n {
+                    let s: f64 = (0..=i).map(|l| u[l + i * n] * u[l + j * n]).sum();
+                    assert!(
+                        (s - a[i + j * n]).abs() <= tol,
+                        "n={n} ({i},{j}): {s} vs {}",
+                        a[i + j * n]
+                    );
+                }
+            }
+            // A x = b for a known x: cond(A) ≤ 4, so the forward error is a few n·ε.
+            let x_true = values(n, 99);
+            let mut x: Vec<f64> = (0..n)
+                .map(|i| (0..n).map(|j| a[i.min(j) + i.max(j) * n] * x_true[j]).sum())
+                .collect();
+            cholesky_solve(&u, n, &mut x);
+            for (got, want) in x.iter().zip(&x_true) {
+                assert!(
+                    (got - want).abs() <= 4.0 * 4.0 * n as f64 * f64::EPSILON,
+                    "n={n}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn cholesky_refuses_a_matrix_that_is_not_positive_definite() {
+        let n = 70;
+        let mut a = spd(n, 3);
+        a[65 + 65 * n] = -1.0; // a negative pivot in the second block
+        assert!(!cholesky_upper(&mut a.clone(), n));
+        let mut b = spd(n, 4);
+        b[3 + 10 * n] = f64::NAN;
+        assert!(!cholesky_upper(&mut b, n));
+        let mut zero = vec![0.0; 9];
+        assert!(!cholesky_upper(&mut zero, 3));
+        a[65 + 65 * n] = f64::INFINITY;
+        assert!(!cholesky_upper(&mut a, n));
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    use std::time::Instant;
+
+    /// `cargo test --release ridge::timing -- --ignored --nocapture`: the SYRK and the
+    /// Cholesky on the Humanoid baseline's shapes.
+    #[test]
+    #[ignore]
+    fn time_parts() {
+        let (n, rows) = (700, 5000);
+        let x: Vec<f64> = (0..rows * n)
+            .map(|i| ((i * 7919) % 1000) as f64 / 1000.0)
+            .collect();
+        let mut c = vec![0.0; n * n];
+        for _ in 0..3 {
+            let t = Instant::now();
+            syrk_upper(&mut c, n, n, rows, false, |k, row| {
+                row.copy_from_slice(&x[k * n..(k + 1) * n])
+            });
+            let s = t.elapsed().as_secs_f64();
+            println!(
+                "syrk {n}x{rows}: {:.1} ms, {:.1} GFLOP/s",
+                s * 1e3,
+                (n * n * rows) as f64 / s / 1e9
+            );
+        }
+        for i in 0..n {
+            c[i + i * n] += 1.0;
+        }
+        for _ in 0..3 {
+            let mut a = c.clone();
+            let t = Instant::now();
+            assert!(cholesky_upper(&mut a, n));
+            let s = t.elapsed().as_secs_f64();
+            println!(
+                "cholesky {n}: {:.2} ms, {:.1} GFLOP/s",
+                s * 1e3,
+                (n * n * n) as f64 / 3.0 / s / 1e9
+            );
+        }
+    }
+}
