@@ -8,15 +8,16 @@ Run (from the repository root)::
 
 A study (``hapg compare``) runs each job with ``workers=0``, one job per core. This measures
 such jobs: each method of the family with its ``default`` preset on each Table 1 task, for a
-window of about two of HAPG's epochs (2·(N + (p − 1)·B) probes: 19,000 on the 500-step tasks),
+window of two of HAPG's epochs (2·(N + (p − 1)·B) probes) or four REINFORCE batches, whichever
+is longer (20,000 probes on every task),
 into a temporary run folder (progress.csv and checkpoints, as in a study).
 
 * **early**: from the random initial policy, whose episodes end after a few dozen steps on the
   tasks that end episodes early (the cart-pole, Walker2d, Humanoid).
-* **late**: the same window on episodes that run to the horizon, as a trained policy's do.
-  The env is made so that it does not end episodes early (MuJoCo's
-  ``terminate_when_unhealthy=False``; the cart-pole with its bounds removed). The other
-  tasks never end early, so their two windows differ only in noise.
+* **late**: the same window on episodes that run to the horizon, as a trained policy's do:
+  the env is wrapped so that it never ends an episode early (``NeverEndsEarly``; a fallen
+  walker's physics then goes on). The other tasks never end early, so their two windows
+  differ only in noise.
 
 The share is measured along the run's critical path, as bench_training_share.py's is:
 1 − (env.step and env.reset time of each sample call's slowest worker) / wall time, from the
@@ -24,7 +25,11 @@ end of the first iteration to the end of the window (start-up and imports exclud
 ``workers=0`` that is the main process's own time in env.step and env.reset.
 
 Each row also gives the env time per probe, the rest per probe (what a faster hapg could
-remove), and the wall time of the window. Results: benchmarks/results_study_overhead.txt.
+remove), and the wall time of the window. Where a method's ``default`` preset stops the run
+before half the window is done (the family's defaults were tuned on the cart-pole and carried
+over; an importance log-weight past ``max_log_weight`` stops most of them), the window is run
+again with the step size divided by 100, and the row says so: an iteration's work does not
+depend on the step size. Results: benchmarks/results_study_overhead.txt.
 """
 
 from __future__ import annotations
@@ -43,46 +48,66 @@ import gymnasium as gym
 import hapg
 from hapg.algos import ALGORITHMS
 from hapg.methods import METHOD_NAMES
-from hapg.presets import TABLE_1
+from hapg.presets import TABLE_1, make_config
 
 TASKS = ["CartPole", "Swimmer-v5", "Reacher-v5", "Walker2d-v5", "Humanoid-v5",
          "HumanoidStandup-v5"]  # fmt: skip
 TARGET = 0.10  # issue 14: under 10 % outside env stepping with workers=0
 
 
+class NeverEndsEarly(gym.Wrapper):
+    """Episodes end only at the horizon (``terminated`` is always False)."""
+
+    def step(self, action: Any) -> Any:
+        obs, reward, _, truncated, info = self.env.step(action)
+        return obs, reward, False, truncated, info
+
+
 def late_env(env_id: str) -> gym.Env:
-    """``env_id`` made so that it never ends an episode early (only at the horizon)."""
-    if env_id in ("Walker2d-v5", "Humanoid-v5", "Hopper-v5", "Ant-v5"):
-        return gym.make(env_id, terminate_when_unhealthy=False)
-    env = gym.make(env_id)
-    if hasattr(env.unwrapped, "bounds"):  # hapg's continuous cart-pole
-        env.unwrapped.bounds = tuple(math.inf for _ in env.unwrapped.bounds)
-    return env
+    """``env_id`` made so that it never ends an episode early."""
+    return NeverEndsEarly(gym.make(env_id))
 
 
 def window_steps(task: str) -> int:
+    """Two of HAPG's epochs, N + (p − 1)·B probes each, and at least four REINFORCE batches."""
     t = TABLE_1[task]
-    return 2 * (t.hapg_m0 + (t.hapg_p - 1) * t.hapg_m)
+    return max(2 * (t.hapg_m0 + (t.hapg_p - 1) * t.hapg_m), 4 * t.reinforce_batch)
 
 
-def measure(task: str, method: str, workers: int, window: str) -> dict[str, float]:
+def measure(
+    task: str, method: str, workers: int, window: str, step_scale: float = 1.0
+) -> dict[str, Any]:
     env_id = TABLE_1[task].env_id
     env: Any = task if window == "early" else functools.partial(late_env, env_id)
     cls = ALGORITHMS[method]
+    settings = {}
+    if step_scale != 1.0:
+        key = "mbpg_k" if method in ("ismbpg", "hambpg") else "lr"
+        settings[key] = getattr(make_config(task, method, preset="default"), key) * step_scale
     with tempfile.TemporaryDirectory() as run_dir:
-        algo = cls(env, preset="default", seed=0, workers=workers, verbose=0, run_dir=run_dir)
+        algo = cls(env, preset="default", seed=0, workers=workers, verbose=0, run_dir=run_dir,
+                   **settings)  # fmt: skip
         marks: list[tuple[float, int, float]] = []
 
         def note(a: hapg.algos.Algorithm) -> None:
             marks.append((time.perf_counter(), a.num_timesteps, a.last_log["time/env_seconds"]))
 
-        algo.learn(window_steps(task), callback=note)
+        stopped = ""
+        try:
+            algo.learn(window_steps(task), callback=note)
+        except hapg.TrainingError as e:  # measured up to the stop, and said so
+            stopped = str(e).split(":")[0]
         t = algo.timings
     probes = marks[-1][1] - marks[0][1]
     steady_wall = marks[-1][0] - marks[0][0]
-    # The first iteration's slowest worker is taken to have spent the workers' mean env time
-    # (as in bench_training_share.py); with workers=0 the two are the same.
-    critical_env = t["critical_env_seconds"] - marks[0][2]
+    if workers == 0 or stopped:
+        # The main process's own env time of the iterations after the first (with workers,
+        # the workers' mean: a stopped run's last call is not in the marks).
+        critical_env = sum(m[2] for m in marks[1:])
+    else:
+        # The first iteration's slowest worker is taken to have spent the workers' mean env
+        # time (as in bench_training_share.py).
+        critical_env = t["critical_env_seconds"] - marks[0][2]
     return {
         "iterations": len(marks),
         "probes": probes,
@@ -91,8 +116,26 @@ def measure(task: str, method: str, workers: int, window: str) -> dict[str, floa
         "env_us": 1e6 * critical_env / max(probes, 1),
         "rest_us": 1e6 * (steady_wall - critical_env) / max(probes, 1),
         "ep_len": float(algo.last_log.get("rollout/ep_len_mean", math.nan)),
-        "learn_wall": t["wall_seconds"],
+        "stopped": stopped,
     }
+
+
+def measure_whole_window(task: str, method: str, workers: int, window: str) -> dict[str, Any]:
+    """:func:`measure`, and again with the step size divided by 100 if the default preset's
+    run stops (a log-weight past max_log_weight, say) before half the window: an
+    iteration's work does not depend on the step size, only whether the run goes on."""
+    r = measure(task, method, workers, window)
+    r["note"] = ""
+    if r["stopped"] and r["probes"] < window_steps(task) / 2:
+        first = r["stopped"]
+        r = measure(task, method, workers, window, step_scale=0.01)
+        r["note"] = f"step size ÷ 100 (the default stopped at {first})"
+        if r["stopped"]:
+            r["note"] += f"; stopped again at {r['stopped']}"
+    elif r["stopped"]:
+        r["note"] = f"stopped at {r['stopped']}, measured up to it"
+    r["valid"] = r["probes"] >= window_steps(task) / 2
+    return r
 
 
 def main() -> None:
@@ -109,23 +152,26 @@ def main() -> None:
           f"hapg {hapg.__version__}")  # fmt: skip
     print(f"# load average before: {os.getloadavg()[0]:.2f}", flush=True)
     print("| task | method | workers | window | ep. length | probes | wall (s) | env µs/probe "
-          "| rest µs/probe | share outside |")  # fmt: skip
-    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|")
+          "| rest µs/probe | share outside | note |")  # fmt: skip
+    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
     misses = []
     started = time.perf_counter()
     for task in tasks:
         for method in methods:
             for w in workers:
                 for window in windows:
-                    r = measure(task, method, w, window)
+                    r = measure_whole_window(task, method, w, window)
+                    share = f"{100 * r['share']:.1f} %" if r["valid"] else "—"
                     print(
                         f"| {task} | {method} | {w} | {window} | {r['ep_len']:.0f} "
                         f"| {r['probes']:,.0f} | {r['wall']:.1f} | {r['env_us']:.0f} "
-                        f"| {r['rest_us']:.0f} | {100 * r['share']:.1f} % |",
+                        f"| {r['rest_us']:.0f} | {share} | {r['note']} |",
                         flush=True,
                     )
-                    if w == 0 and not r["share"] < TARGET:
-                        misses.append(f"{task} {method} {window} ({100 * r['share']:.1f} %)")
+                    if w == 0 and r["valid"] and not r["share"] < TARGET:
+                        misses.append(f"{task} {method} {window} ({share})")
+                    elif not r["valid"]:
+                        misses.append(f"{task} {method} {window} (not measured: {r['note']})")
     print(f"\n# load average after: {os.getloadavg()[0]:.2f}; "
           f"{time.perf_counter() - started:.0f} s in all")  # fmt: skip
     print(f"target: under {100 * TARGET:.0f} % outside env stepping with workers=0")
