@@ -63,9 +63,10 @@ class NeverEndsEarly(gym.Wrapper):
         return obs, reward, False, truncated, info
 
 
-def late_env(env_id: str) -> gym.Env:
-    """``env_id`` made so that it never ends an episode early."""
-    return NeverEndsEarly(gym.make(env_id))
+def late_env(task: str) -> gym.Env:
+    """``task``'s env at its Table 1 horizon, made so that it never ends an episode early."""
+    t = TABLE_1[task]
+    return NeverEndsEarly(gym.make(t.env_id, max_episode_steps=t.horizon))
 
 
 def window_steps(task: str) -> int:
@@ -77,8 +78,7 @@ def window_steps(task: str) -> int:
 def measure(
     task: str, method: str, workers: int, window: str, step_scale: float = 1.0
 ) -> dict[str, Any]:
-    env_id = TABLE_1[task].env_id
-    env: Any = task if window == "early" else functools.partial(late_env, env_id)
+    env: Any = task if window == "early" else functools.partial(late_env, task)
     cls = ALGORITHMS[method]
     settings = {}
     if step_scale != 1.0:
