@@ -297,51 +297,40 @@ def test_a_run_stopped_by_its_callback_goes_on_as_if_never_stopped(tmp_path):
     assert _rows(tmp_path / "straight") == _rows(tmp_path / "stopped")
 
 
-@pytest.mark.parametrize(("workers", "bad_iteration"), [(0, 3), (2, 6)])
-def test_non_finite_return_stops_with_the_iteration_and_keeps_the_checkpoint(
-    tmp_path, monkeypatch, workers, bad_iteration
-):
-    # Each env's rewards turn NaN after its 300th step: with 2 workers each steps 50 a batch.
-    # There the NaN is found while weighing a part that came back early, or the last part.
-    # The workers cannot make the env from its id (only this process registered it), so
-    # they get its class.
-    monkeypatch.setattr(
-        hapg.algos.base, "Sampler", lambda env, *args, **kw: Sampler(NanAfterEnv, *args, **kw)
-    )
-    run = hapg.REINFORCE(
-        NAN_ENV_ID, seed=0, verbose=0, workers=workers, batch_size=100, checkpoint_every=1,
-        run_dir=tmp_path / "run",
-    )  # fmt: skip
-    with pytest.raises(
-        hapg.TrainingError, match=rf"iteration {bad_iteration}: the return is not finite"
-    ):
-        run.learn(10_000)
-    _, meta = load_checkpoint(tmp_path / "run")
-    assert meta["iteration"] == bad_iteration
-    assert meta["num_timesteps"] == 100 * bad_iteration
-    assert meta["sampler_calls"] == {"0": bad_iteration}
+NON_FINITE_CASES = {
+    # The return turns NaN: found while weighing a part that came back early, or the last one.
+    "return": (NanAfterEnv, r"the return is not finite"),
+    # The observation turns NaN: the rollout names it before the policy or the baseline can.
+    "observation": (
+        NanObsAfterEnv,
+        r"the env returned an observation that is not finite \(nan in its entry 1, at step 1 "
+        r"of an episode\)",
+    ),
+}
 
 
+@pytest.mark.parametrize("what", list(NON_FINITE_CASES))
 @pytest.mark.parametrize(("workers", "bad_iteration"), [(0, 3), (2, 6)])
-def test_non_finite_observation_stops_with_the_iteration_and_keeps_the_checkpoint(
-    tmp_path, monkeypatch, workers, bad_iteration
+def test_a_non_finite_number_stops_with_the_iteration_and_keeps_the_checkpoint(
+    tmp_path, monkeypatch, what, workers, bad_iteration
 ):
-    # As above, but the observations turn NaN (the rewards stay finite).
+    # Each env's rewards (or observations) turn NaN after its 300th step: with 2 workers each
+    # steps 50 a batch. The workers cannot make the env from its id (only this process
+    # registered it), so they get its class.
+    env_class, message = NON_FINITE_CASES[what]
     monkeypatch.setattr(
-        hapg.algos.base, "Sampler", lambda env, *args, **kw: Sampler(NanObsAfterEnv, *args, **kw)
+        hapg.algos.base, "Sampler", lambda env, *args, **kw: Sampler(env_class, *args, **kw)
     )
     run = hapg.REINFORCE(
         NAN_ENV_ID, seed=0, verbose=0, workers=workers, batch_size=100, checkpoint_every=1,
         baseline="linear", run_dir=tmp_path / "run",
     )  # fmt: skip
-    with pytest.raises(
-        hapg.TrainingError,
-        match=rf"iteration {bad_iteration}: the env returned an observation that is not "
-        r"finite \(nan in its entry 1, at step 1 of an episode\)",
-    ):
+    with pytest.raises(hapg.TrainingError, match=rf"iteration {bad_iteration}: {message}"):
         run.learn(10_000)
     _, meta = load_checkpoint(tmp_path / "run")
     assert meta["iteration"] == bad_iteration
+    assert meta["num_timesteps"] == 100 * bad_iteration
+    assert meta["sampler_calls"] == {"0": bad_iteration}
 
 
 def test_the_baseline_names_a_non_finite_observation():

@@ -284,6 +284,7 @@ pub fn reward_to_go(rewards: &[f64], lengths: &[i64], gamma: f64) -> Result<Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_values::values;
 
     fn steps_of(obs: &[f64], obs_dim: usize, step_index: &[i64]) -> Steps<'static> {
         Steps {
@@ -291,19 +292,6 @@ mod tests {
             obs_dim,
             step_index: Vec::leak(step_index.to_vec()),
         }
-    }
-
-    /// Values in [-1, 1) (xorshift).
-    fn values(len: usize, seed: u64) -> Vec<f64> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-            })
-            .collect()
     }
 
     #[test]

@@ -706,20 +706,7 @@ fn gemm_few(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A small deterministic generator of values in [-1, 1) with full mantissas, so that any
-    /// change in the order of roundings shows in the bits.
-    fn values(len: usize, seed: u64) -> Vec<f64> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-            })
-            .collect()
-    }
+    use crate::test_values::values;
 
     /// The definition the blocked kernels follow: each entry one fused multiply-add chain over
     /// the inner index in increasing order, from zero, then stored or added.

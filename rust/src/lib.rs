@@ -24,6 +24,8 @@ pub mod policy;
 #[cfg(feature = "python")]
 mod python;
 mod ridge;
+#[cfg(test)]
+mod test_values;
 
 pub use batch::{CategoricalPolicy, GaussianPolicy, Policy};
 pub use error::{Error, Result};

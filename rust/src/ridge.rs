@@ -345,20 +345,7 @@ fn substitutions(u: &[f64], n: usize, x: &mut [f64]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Values in [-1, 1) with full mantissas (xorshift), so that a change in the order of
-    /// roundings shows in the bits.
-    fn values(len: usize, seed: u64) -> Vec<f64> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-            })
-            .collect()
-    }
+    use crate::test_values::values;
 
     /// The definition the SYRK follows: per entry, per block of KC rows, a fused chain from
     /// zero, added to (or subtracted from) the entry.
