@@ -2,7 +2,7 @@
 
 Run (from the repository root)::
 
-    python benchmarks/bench_study_overhead.py                        # everything (~40 min)
+    python benchmarks/bench_study_overhead.py                        # everything
     python benchmarks/bench_study_overhead.py --tasks Humanoid-v5 --methods hapg,reinforce
     python benchmarks/bench_study_overhead.py --workers 0 --windows early
 
@@ -24,7 +24,8 @@ The share is measured along the run's critical path, as bench_training_share.py'
 end of the first iteration to the end of the window (start-up and imports excluded). With
 ``workers=0`` that is the main process's own time in env.step and env.reset.
 
-Each row also gives the env time per probe, the rest per probe (what a faster hapg could
+Every task and method with ``--workers 0`` took about 25 minutes on 2 cores, in the pieces that
+made benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the rest per probe (what a faster hapg could
 remove), and the wall time of the window. Where a method's ``default`` preset stops the run
 before half the window is done (the family's defaults were tuned on the cart-pole and carried
 over; an importance log-weight past ``max_log_weight`` stops most of them), the window is run

@@ -230,8 +230,9 @@ def test_the_core_prediction_is_the_features_times_the_weights():
     steps = rng.integers(0, 500, 400).astype(np.int64)
     w = rng.standard_normal(18)
     phi = linear_features(obs, steps)
-    # |fl(Σ x_i) − Σ x_i| ≤ (n − 1)·ε·Σ|x_i| for any order of summation
-    bound = (len(w) - 1) * np.finfo(float).eps * (np.abs(phi) @ np.abs(w))
+    # |fl(Σ x_i y_i) − Σ x_i y_i| ≤ γ_n·Σ|x_i y_i| for any order of summation (Higham, §3.1),
+    # γ_n < n·ε; the core and numpy each make such an error
+    bound = 2 * len(w) * np.finfo(float).eps * (np.abs(phi) @ np.abs(w))
     got = _core.linear_baseline_predict(obs, steps, w)
     assert np.all(np.abs(got - phi @ w) <= bound)
 

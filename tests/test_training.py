@@ -333,15 +333,6 @@ def test_a_non_finite_number_stops_with_the_iteration_and_keeps_the_checkpoint(
     assert meta["sampler_calls"] == {"0": bad_iteration}
 
 
-def test_the_baseline_names_a_non_finite_observation():
-    run = hapg.REINFORCE(NAN_ENV_ID, seed=0, verbose=0, batch_size=100, baseline="linear")
-    part = Batch(np.array([[0.0, 1.0], [np.inf, 0.0]]), np.zeros((2, 1)), np.zeros(2),
-                 np.array([2]), np.array([False]))  # fmt: skip
-    with pytest.raises(hapg.TrainingError, match=r"iteration 0: a sampled observation is not "
-                       r"finite \(inf in its entry 0\)"):  # fmt: skip
-        run._weigh_part(part)
-
-
 def test_learns_on_the_continuous_cartpole():
     """REINFORCE with Table 1's CartPole settings reaches a high return on a small budget.
 

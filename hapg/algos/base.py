@@ -223,30 +223,13 @@ class Algorithm:
         """
         returns = discounted_returns(part, self.config.gamma, self.config.psi)  # type: ignore[arg-type]
         self._check_finite("return", returns)
-        # The baseline checks the observations first (a NaN there also spoils the actions,
-        # and the observation is the cause to name).
-        predicted = None if self.baseline is None else self._predict_baseline(part)
         if part.actions.dtype == np.float64 and not np.all(np.isfinite(part.actions)):
             # θ grew so large that the policy's actions overflowed
             raise TrainingError(f"iteration {self.iteration}: a sampled action is not finite")
-        if predicted is None:
+        if self.baseline is None:
             return Weighed(part, returns, returns, np.zeros_like(returns))
+        predicted = self.baseline.predict(part)
         return Weighed(part, returns - predicted, returns, predicted)
-
-    def _predict_baseline(self, part: Batch) -> NDArray[np.float64]:
-        assert self.baseline is not None
-        try:
-            return self.baseline.predict(part)
-        except ValueError:
-            obs = part.obs.reshape(part.n_steps, -1)
-            rows, cols = np.nonzero(~np.isfinite(obs))
-            if len(rows) == 0:
-                raise
-            raise TrainingError(
-                f"iteration {self.iteration}: a sampled observation is not finite "
-                f"({obs[rows[0], cols[0]]} in its entry {cols[0]}); the linear baseline needs "
-                "finite observations (the simulation may have become unstable)"
-            ) from None
 
     def _sample_weighed(
         self,

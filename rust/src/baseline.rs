@@ -80,7 +80,8 @@ pub fn feature_count(obs_dim: usize) -> usize {
 }
 
 /// Σ x_i y_i in four interleaved chains of plain multiplies and adds (vectorized on every
-/// CPU), then the remainder.
+/// CPU), then the remainder. Not ridge.rs's fused one: outside a function compiled for FMA,
+/// `mul_add` is a call to libm's `fma`, and the predictions and Φᵀα run in plain code.
 fn dot(x: &[f64], y: &[f64]) -> f64 {
     let mut sums = [0.0f64; 4];
     let (xs, ys) = (x.chunks_exact(4), y.chunks_exact(4));
@@ -166,20 +167,7 @@ fn fit_primal(
             *r += x * targets[k];
         }
     });
-    for reg in regs {
-        let mut system = gram.clone();
-        for i in 0..f {
-            system[i + i * f] += reg;
-        }
-        if cholesky_upper(&mut system, f) {
-            let mut w = rhs.clone();
-            cholesky_solve(&system, f, &mut w);
-            if w.iter().all(|x| x.is_finite()) {
-                return Some(w);
-            }
-        }
-    }
-    None
+    solve_regularized(&gram, f, &rhs, regs, |w| w)
 }
 
 /// `w = Φᵀα` with `(ΦΦᵀ + λI) α = y`.
@@ -189,45 +177,53 @@ fn fit_dual(
     f: usize,
     regs: impl Iterator<Item = f64>,
 ) -> Option<Vec<f64>> {
-    let (n, d) = (steps.len(), steps.obs_dim);
-    // Φᵀ, row-major (f, n): the rows the SYRK of ΦΦᵀ reads, and the rows of w = Φᵀα. The
-    // observations are transposed in tiles (a row-by-row scatter missed the cache on every
-    // write), then each feature's row is made from its observation's row.
-    let mut phi_t = vec![0.0; f * n];
+    let n = steps.len();
+    // Φᵀ, row-major (f, n): the rows the SYRK of ΦΦᵀ reads, and the rows of w = Φᵀα. Φ's rows
+    // are made in tiles and transposed tile by tile (a row-by-row scatter misses the cache on
+    // every write).
     const TILE: usize = 32;
+    let mut phi_t = vec![0.0; f * n];
+    let mut tile = vec![0.0; TILE * f];
     for k0 in (0..n).step_by(TILE) {
-        for j0 in (0..d).step_by(TILE) {
-            for k in k0..(k0 + TILE).min(n) {
-                for j in j0..(j0 + TILE).min(d) {
-                    phi_t[j * n + k] = steps.obs[k * d + j].clamp(-10.0, 10.0);
-                }
+        let rows = TILE.min(n - k0);
+        for (k, row) in tile.chunks_exact_mut(f).take(rows).enumerate() {
+            steps.features_into(k0 + k, row);
+        }
+        for (j, out) in phi_t.chunks_exact_mut(n).enumerate() {
+            for (k, x) in out[k0..k0 + rows].iter_mut().enumerate() {
+                *x = tile[k * f + j];
             }
         }
-    }
-    let (c, rest) = phi_t.split_at_mut(d * n);
-    let (c2, t) = rest.split_at_mut(d * n);
-    c2.iter_mut().zip(c.iter()).for_each(|(y, x)| *y = x * x);
-    for (k, h) in steps.step_index.iter().enumerate() {
-        let h = *h as f64 / 100.0;
-        t[k] = h;
-        t[n + k] = h * h;
-        t[2 * n + k] = h * h * h;
-        t[3 * n + k] = 1.0;
     }
     let mut kernel = vec![0.0; n * n];
     syrk_upper(&mut kernel, n, n, f, false, |j, out| {
         out.copy_from_slice(&phi_t[j * n..][..n]);
     });
+    solve_regularized(&kernel, n, targets, regs, |alpha| {
+        (0..f).map(|j| dot(&phi_t[j * n..][..n], &alpha)).collect()
+    })
+}
+
+/// Garage's fallback: for each λ of `regs` in turn, solves `(A + λI) x = b` (A's upper
+/// triangle, column-major `m × m`) by Cholesky, and returns `weights(x)` as soon as the
+/// factorization succeeds and those weights are finite; None if no λ does.
+fn solve_regularized(
+    a: &[f64],
+    m: usize,
+    b: &[f64],
+    regs: impl Iterator<Item = f64>,
+    weights: impl Fn(Vec<f64>) -> Vec<f64>,
+) -> Option<Vec<f64>> {
     for reg in regs {
-        let mut system = kernel.clone();
-        for i in 0..n {
-            system[i + i * n] += reg;
+        let mut system = a.to_vec();
+        for i in 0..m {
+            system[i + i * m] += reg;
         }
-        if cholesky_upper(&mut system, n) {
-            let mut alpha = targets.to_vec();
-            cholesky_solve(&system, n, &mut alpha);
-            let w: Vec<f64> = (0..f).map(|j| dot(&phi_t[j * n..][..n], &alpha)).collect();
-            if w.iter().all(|x| x.is_finite()) {
+        if cholesky_upper(&mut system, m) {
+            let mut x = b.to_vec();
+            cholesky_solve(&system, m, &mut x);
+            let w = weights(x);
+            if w.iter().all(|v| v.is_finite()) {
                 return Some(w);
             }
         }
@@ -303,16 +299,37 @@ mod tests {
         let steps = steps_of(&obs, d, &step_index);
         let targets = values(n, 2);
         let f = feature_count(d);
-        let regs = || [1e-2].into_iter();
+        let lambda = 1e-2;
+        let regs = || [lambda].into_iter();
         let primal = fit_primal(&steps, &targets, f, regs()).unwrap();
         let dual = fit_dual(&steps, &targets, f, regs()).unwrap();
-        // λ = 0.01 keeps both systems' κ below ~10⁶ (their smallest eigenvalue is λ), so both
-        // solves are good to ~κε ≈ 10⁻¹⁰ relative.
+        // Both solve (a PSD matrix + λI) systems, so their eigenvalues lie in [λ, trace]:
+        // κ ≤ trace/λ for either, and trace(ΦᵀΦ) = trace(ΦΦᵀ) = Σ φ². A Cholesky solve of an
+        // m × m system is good to κ·m·γ_{3m+1} relative (Higham, Thm 10.4 with
+        // ‖|Uᵀ||U|‖ ≤ m‖A‖). The two may differ by both errors; the dual's product w = Φᵀα
+        // can amplify α's error by ‖Φ‖‖α‖/‖w‖, which this bound does not cover (it is small
+        // for this system, whose w is not a near-cancellation).
+        let mut row = vec![0.0; f];
+        let trace: f64 = (0..n)
+            .map(|k| {
+                steps.features_into(k, &mut row);
+                row.iter().map(|x| x * x).sum::<f64>()
+            })
+            .sum::<f64>()
+            + f as f64 * lambda;
+        let kappa = trace / lambda;
+        let gamma =
+            |m: usize| m as f64 * f64::EPSILON / 2.0 / (1.0 - m as f64 * f64::EPSILON / 2.0);
+        let tol = kappa * (f as f64 * gamma(3 * f + 1) + n as f64 * gamma(3 * n + 1));
+        assert!(
+            tol < 1e-6,
+            "the test system should be well enough conditioned: {tol}"
+        );
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let diff: Vec<f64> = primal.iter().zip(&dual).map(|(a, b)| a - b).collect();
         assert!(
-            norm(&diff) <= 1e-8 * norm(&primal),
-            "{} vs {}",
+            norm(&diff) <= tol * norm(&primal),
+            "{} vs {} (tolerance {tol})",
             norm(&diff),
             norm(&primal)
         );

@@ -84,16 +84,7 @@ fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArrayDyn<'_, T>) -
 
 /// The trajectory lengths argument: a 1-d int64 array, copied out.
 fn lengths_arg(lengths: &Bound<'_, PyAny>) -> PyResult<Vec<i64>> {
-    let (array, shape) = array_arg::<i64>("lengths", "int64", lengths)?;
-    if shape.len() != 1 {
-        return Err(PyValueError::new_err(format!(
-            "lengths: expected shape (n_traj,), got {}",
-            crate::error::shape_str(&shape)
-        )));
-    }
-    let ro = readonly("lengths", &array)?;
-    let values = c_order(&ro).into_owned();
-    Ok(values)
+    int64_vector_arg("lengths", lengths)
 }
 
 /// A real-number argument (a Python float or int, or a numpy scalar), named `arg` if it is not.
@@ -707,12 +698,7 @@ fn num_threads() -> usize {
 /// A 1-d int64 array argument, copied out.
 fn int64_vector_arg(arg: &'static str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<i64>> {
     let (array, shape) = array_arg::<i64>(arg, "int64", obj)?;
-    if shape.len() != 1 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected a 1-d array, got shape {}",
-            crate::error::shape_str(&shape)
-        )));
-    }
+    check_vector(arg, &shape)?;
     let ro = readonly(arg, &array)?;
     let values = c_order(&ro).into_owned();
     Ok(values)

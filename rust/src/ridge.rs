@@ -414,19 +414,31 @@ mod tests {
         a
     }
 
+    /// γ_k = k·ε/2 / (1 − k·ε/2), Higham's constant for k roundings (ε/2 the unit roundoff).
+    fn gamma(k: usize) -> f64 {
+        let ku = k as f64 * f64::EPSILON / 2.0;
+        ku / (1.0 - ku)
+    }
+
     #[test]
     fn cholesky_factors_and_solves_within_rounding() {
+        // The bounds are Higham's (Accuracy and Stability of Numerical Algorithms, 2nd ed.):
+        // Thm 10.3, ÛᵀÛ = A + ΔA with |ΔA| ≤ γ_{n+1}|Ûᵀ||Û|, for any order of the sums (so
+        // for the blocked order too); Thm 10.4, the solve is (A + ΔA)x̂ = b with
+        // |ΔA| ≤ γ_{3n+1}|Ûᵀ||Û|; and |Ûᵀ||Û| ≤ ‖û_i‖‖û_j‖ entrywise (Cauchy–Schwarz on
+        // U's columns).
         for &n in &[1, 2, 5, 63, 64, 65, 130, 201] {
             let a = spd(n, n as u64);
             let mut u = a.clone();
             assert!(cholesky_upper(&mut u, n));
-            // ‖UᵀU − A‖ ≤ c·n·ε‖A‖ entrywise for the backward error of Cholesky (Higham,
-            // Accuracy and Stability, Thm 10.3: (n+1)u|Uᵀ||U|, and |Uᵀ||U| ≤ n‖A‖ here
-            // up to the ≤ 3 eigenvalue spread); 4n·ε leaves room for that spread.
-            let tol = 4.0 * n as f64 * f64::EPSILON * 3.0;
+            let norms: Vec<f64> = (0..n)
+                .map(|i| (0..=i).map(|l| u[l + i * n].powi(2)).sum::<f64>().sqrt())
+                .collect();
             for i in 0..n {
                 for j in i..n {
+                    // The test's own sum of ÛᵀÛ adds γ_n|Ûᵀ||Û| to the factor's γ_{n+1}.
                     let s: f64 = (0..=i).map(|l| u[l + i * n] * u[l + j * n]).sum();
+                    let tol = (gamma(n + 1) + gamma(n)) * norms[i] * norms[j];
                     assert!(
                         (s - a[i + j * n]).abs() <= tol,
                         "n={n} ({i},{j}): {s} vs {}",
@@ -434,18 +446,34 @@ mod tests {
                     );
                 }
             }
-            // A x = b for a known x: cond(A) ≤ 4, so the forward error is a few n·ε.
+            // A x = b for a known x. With b̂ = fl(A x), |b̂ − A x| ≤ γ_n|A||x|, and
+            // ‖x̂ − x‖ ≤ ‖A⁻¹‖(‖b̂ − Ax‖ + ‖ΔA‖‖x̂‖) where ‖ΔA‖₂ ≤ ‖ΔA‖_F ≤ γ_{3n+1}Σ‖û_i‖²
+            // and ‖A⁻¹‖₂ ≤ 1: A = BᵀB/m + I has no eigenvalue below 1.
             let x_true = values(n, 99);
+            let entry = |i: usize, j: usize| a[i.min(j) + i.max(j) * n];
             let mut x: Vec<f64> = (0..n)
-                .map(|i| (0..n).map(|j| a[i.min(j) + i.max(j) * n] * x_true[j]).sum())
+                .map(|i| (0..n).map(|j| entry(i, j) * x_true[j]).sum())
                 .collect();
+            let rhs_error: f64 = (0..n)
+                .map(|i| {
+                    (0..n)
+                        .map(|j| (entry(i, j) * x_true[j]).abs())
+                        .sum::<f64>()
+                        .powi(2)
+                })
+                .sum::<f64>()
+                .sqrt()
+                * gamma(n);
             cholesky_solve(&u, n, &mut x);
-            for (got, want) in x.iter().zip(&x_true) {
-                assert!(
-                    (got - want).abs() <= 4.0 * 4.0 * n as f64 * f64::EPSILON,
-                    "n={n}"
-                );
-            }
+            let x_norm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let delta_a = gamma(3 * n + 1) * norms.iter().map(|v| v * v).sum::<f64>();
+            let error = x
+                .iter()
+                .zip(&x_true)
+                .map(|(g, w)| (g - w).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(error <= rhs_error + delta_a * x_norm, "n={n}: {error}");
         }
     }
 
