@@ -90,6 +90,7 @@ nav:
       - Estimators: api/estimators.md
   - Performance: performance.md
   - Results: results.md
+  - Study protocol: study-protocol.md
   - Correctness: correctness.md
   - Development: development.md
   - Changelog: changelog.md

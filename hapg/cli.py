@@ -135,6 +135,12 @@ def _parser() -> argparse.ArgumentParser:
         "--jobs", type=int, help="local backend: jobs at once (default: the number of cores)"
     )
     compare.add_argument("--address", help="ray backend: the cluster's address (default: local)")
+    compare.add_argument(
+        "--summaries",
+        type=Path,
+        metavar="DIR",
+        help="write a compact summary of each finished run into DIR (hapg plot DIR reads them)",
+    )
 
     plot = commands.add_parser(
         "plot",
@@ -143,7 +149,7 @@ def _parser() -> argparse.ArgumentParser:
         "DIR: mean return against system probes with bootstrap bands, final return, probes "
         "to a threshold, area under the curve and IQM (see hapg/report.py).",
     )
-    plot.add_argument("study_dir", type=Path, help="a folder of run folders")
+    plot.add_argument("study_dir", type=Path, help="a folder of run folders or run summaries")
     plot.add_argument("--out", type=Path, help="where to write (default DIR/report)")
     plot.add_argument("--confidence", type=float, default=0.9, help="interval level (0.9)")
     plot.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples (2000)")
@@ -335,6 +341,8 @@ def _compare(args: argparse.Namespace) -> int:
         finished += 1
         if result.status == "failed":
             detail = f"failed: {result.error}"
+        elif result.status == "stopped":
+            detail = f"stopped at {result.num_timesteps} probes: {result.error}"
         elif result.status == "skipped":
             detail = "already finished"
         else:
@@ -345,8 +353,9 @@ def _compare(args: argparse.Namespace) -> int:
     terminate_as_interrupt()  # a kill stops the jobs too, each with its checkpoint
     try:
         results = run_study(
-            study, backend=args.backend, jobs=args.jobs, address=args.address, on_result=report
-        )
+            study, backend=args.backend, jobs=args.jobs, address=args.address, on_result=report,
+            summaries=args.summaries,
+        )  # fmt: skip
     except KeyboardInterrupt:
         print(
             "\nhapg: interrupted; the running jobs saved checkpoints. Run the same command "
@@ -359,6 +368,10 @@ def _compare(args: argparse.Namespace) -> int:
         print(f"hapg: error: {len(failed)} of {total} jobs failed: {failed[0].label}: "
               f"{failed[0].error}", file=sys.stderr)  # fmt: skip
         return 1
+    stopped = [r for r in results if r.status == "stopped"]
+    if stopped:
+        print(f"hapg: {len(stopped)} of {total} runs stopped on an error before their budget "
+              "(each folder's stopped.json says why); a re-run skips them")  # fmt: skip
     print(f"hapg: study complete; figures and tables with: hapg plot {study.out}")
     return 0
 

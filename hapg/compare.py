@@ -25,13 +25,14 @@ import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
 from hapg.config import RunConfig
 from hapg.presets import make_config, settings_for, task_name
+from hapg.summaries import STOPPED_NAME, write_summary
 
 BACKENDS = ("local", "ray")
 
@@ -55,6 +56,8 @@ class Job:
 
     config: RunConfig
     run_dir: Path
+    method: str | None = None
+    """The name its summary files the run under (default: its method name)."""
 
     @property
     def label(self) -> str:
@@ -66,7 +69,7 @@ class JobResult:
     """What a finished (or failed) job reports back."""
 
     label: str
-    status: str  # "done", "skipped" (already finished) or "failed"
+    status: str  # "done", "skipped" (already finished or stopped), "stopped" or "failed"
     num_timesteps: int = 0
     seconds: float = 0.0
     last_return: float | None = None
@@ -155,13 +158,26 @@ def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
 
 
 def run_job(job: Job) -> JobResult:
-    """Run (or resume, or skip) one job in this process; errors come back in the result."""
+    """Run (or resume, or skip) one job in this process; errors come back in the result.
+
+    A run that stops on a :class:`hapg.TrainingError` (a number gone bad, such as an
+    importance log-weight past ``max_log_weight``) is a result of the study, not a failure of
+    it: the job writes ``stopped.json`` into its folder (the error and the probes reached) and
+    reports "stopped", and a re-run of the study skips it, since resuming would stop at the
+    same iteration again, bit for bit.
+    """
     import hapg
 
     hapg.set_num_threads(1)  # one core per job: the jobs are the parallelism
     started = time.perf_counter()
     checkpoint = job.run_dir / CHECKPOINT_NAME
+    stopped = job.run_dir / STOPPED_NAME
+    algo = None
     try:
+        if stopped.exists():
+            return JobResult(
+                job.label, "skipped", int(json.loads(stopped.read_text())["num_timesteps"])
+            )
         if checkpoint.exists():
             _, meta = load_checkpoint(checkpoint)
             if int(meta["num_timesteps"]) >= job.config.total_steps:
@@ -173,6 +189,16 @@ def run_job(job: Job) -> JobResult:
 
             algo = ALGORITHMS[job.config.algo].from_config(job.config, job.run_dir, verbose=0)
         algo.learn(job.config.total_steps)
+    except hapg.TrainingError as e:
+        assert algo is not None
+        error = f"{e}".strip()
+        tmp = stopped.with_name(stopped.name + ".tmp")
+        tmp.write_text(json.dumps({"error": error, "num_timesteps": algo.num_timesteps}) + "\n")
+        tmp.replace(stopped)
+        return JobResult(
+            job.label, "stopped", algo.num_timesteps, time.perf_counter() - started,
+            algo.last_log.get("rollout/ep_rew_mean"), error,
+        )  # fmt: skip
     except Exception as e:  # one failed job must not stop the others
         return JobResult(
             job.label, "failed", seconds=time.perf_counter() - started, error=f"{e}".strip()
@@ -193,8 +219,13 @@ def run_study(
     jobs: int | None = None,
     address: str | None = None,
     on_result: Callable[[JobResult], None] | None = None,
+    summaries: str | Path | None = None,
 ) -> list[JobResult]:
     """Run every job of ``study``; returns their results in the study's order.
+
+    With ``summaries``, each job that finishes (or stops on a TrainingError, or was finished
+    already) gets its summary written there (:mod:`hapg.summaries`) as soon as it reports,
+    under its job's ``method`` name.
 
     ``backend="local"`` runs ``jobs`` processes at once (default: the number of cores);
     ``"ray"`` submits each job as a Ray task (one CPU each) to the cluster at ``address``, or
@@ -209,7 +240,19 @@ def run_study(
         raise ValueError(f"jobs: expected 1 or more, got {jobs}")
     study.out.mkdir(parents=True, exist_ok=True)
     _record_jobs(study)
-    report = on_result or (lambda result: None)
+    callback = on_result or (lambda result: None)
+    by_label = {job.label: job for job in study.jobs}
+
+    def report(result: JobResult) -> JobResult:
+        if summaries is not None and result.status in ("done", "skipped", "stopped"):
+            job = by_label[result.label]
+            try:
+                write_summary(job.run_dir, summaries, job.method)
+            except ValueError as e:  # a run that stopped before it logged anything
+                result = replace(result, status="failed", error=f"no summary: {e}")
+        callback(result)
+        return result
+
     if backend == "ray":
         results = _run_ray(study.jobs, address, report)
     else:
@@ -236,7 +279,7 @@ def _record_jobs(study: Study) -> None:
 
 
 def _run_local(
-    jobs: list[Job], n_processes: int, report: Callable[[JobResult], None]
+    jobs: list[Job], n_processes: int, report: Callable[[JobResult], JobResult]
 ) -> list[JobResult]:
     if n_processes == 1:
         import hapg
@@ -245,8 +288,7 @@ def _run_local(
         results = []
         try:
             for job in jobs:
-                results.append(run_job(job))
-                report(results[-1])
+                results.append(report(run_job(job)))
         finally:
             hapg.set_num_threads(threads)
         return results
@@ -258,8 +300,7 @@ def _run_local(
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
-                    results.append(future.result())
-                    report(results[-1])
+                    results.append(report(future.result()))
         except KeyboardInterrupt as interrupt:
             # A Ctrl-C in a terminal reaches the jobs too, and each saves a checkpoint of its
             # last complete iteration; queued jobs never start. A SIGTERM to this process
@@ -276,7 +317,7 @@ def _run_local(
 
 
 def _run_ray(
-    jobs: list[Job], address: str | None, report: Callable[[JobResult], None]
+    jobs: list[Job], address: str | None, report: Callable[[JobResult], JobResult]
 ) -> list[JobResult]:
     try:
         import ray
@@ -292,8 +333,7 @@ def _run_ray(
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                results.append(ray.get(ref))
-                report(results[-1])
+                results.append(report(ray.get(ref)))
         return results
     finally:
         if started_here:

@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from hapg import stats
+from hapg import stats, summaries
 from hapg.config import method_name
 from hapg.presets import TABLE_1, task_name
 
@@ -110,6 +110,8 @@ class Run:
     returns: FloatArray
     cosine: tuple[FloatArray, FloatArray] | None
     """(probes, cosine) of the rows that log ``diagnostics/cosine``, or None."""
+    stopped: str | None = None
+    """The error that stopped the run before its budget (from a summary), or None."""
 
     @property
     def task(self) -> str:
@@ -246,9 +248,17 @@ def _read_run(folder: Path) -> Run:
     return Run(folder, env, algo, seed, probes, returns, cosine)
 
 
-def _run_folders(root: Path) -> list[Path]:
-    """Folders at any depth below ``root`` with config.json and progress.csv. Links to folders
-    are followed (a study may link runs it shares with another), each real folder once."""
+def _read_summary(path: Path) -> Run:
+    s = summaries.read_summary(path)
+    curve = s["curve"]
+    return Run(path, s["env"], s["method"], s["seed"], curve["probes"], curve["returns"], None,
+               s.get("stopped"))  # fmt: skip
+
+
+def _run_sources(root: Path) -> list[Path]:
+    """Run folders (with config.json and progress.csv) and run summaries (``*.summary.json``)
+    at any depth below ``root``. Links to folders are followed (a study may link runs it
+    shares with another), each real folder once."""
     found, seen = [], set()
     for folder, subfolders, files in os.walk(root, followlinks=True):
         real = os.path.realpath(folder)
@@ -258,22 +268,28 @@ def _run_folders(root: Path) -> list[Path]:
         seen.add(real)
         if "config.json" in files and "progress.csv" in files:
             found.append(Path(folder))
+        found += [Path(folder, f) for f in files if f.endswith(summaries.SUMMARY_SUFFIX)]
     return found
 
 
 def find_runs(study_dir: str | Path) -> list[Run]:
-    """Every run folder at any depth in ``study_dir`` (one with config.json and progress.csv).
+    """Every run at any depth in ``study_dir``: run folders (with config.json and progress.csv)
+    and run summaries (:mod:`hapg.summaries`).
 
     Raises ValueError naming the folder when there is none, when a run's files are malformed,
-    or when two folders hold the same (task, algorithm, seed), which would count a seed twice.
+    or when two of them hold the same (task, algorithm, seed), which would count a seed twice
+    (a folder and its own summary, say: point the report at one or the other).
     """
     root = Path(study_dir)
     if not root.is_dir():
         raise ValueError(f"{root}: not a folder")
-    folders = sorted(_run_folders(root))
-    if not folders:
-        raise ValueError(f"{root}: no run folders (with config.json and progress.csv) in it")
-    runs = [_read_run(folder) for folder in folders]
+    sources = sorted(_run_sources(root))
+    if not sources:
+        raise ValueError(
+            f"{root}: no run folders (with config.json and progress.csv) or run summaries "
+            f"(*{summaries.SUMMARY_SUFFIX}) in it"
+        )
+    runs = [_read_summary(p) if p.is_file() else _read_run(p) for p in sources]
     seen: dict[tuple[str, str, int], Path] = {}
     for run in runs:
         key = (run.task, run.algo, run.seed)
@@ -472,6 +488,8 @@ def _results_md(
         f"- AUC: the curve's mean over the probe grid ({GRID_POINTS} points from the latest "
         "first probe count to the budget), in return units.",
         "- IQM: interquartile mean over seeds (with 3 seeds or fewer, the plain mean).",
+        "- A run that stopped on an error before its budget (counted as 'stopped' beside its "
+        "seeds) keeps its last logged return from there to the budget.",
         "",
     ]
     header = (
@@ -497,6 +515,9 @@ def _results_md(
                 shown = _fmt_probes(median) if math.isfinite(median) else "not reached"
                 to_threshold = f"{shown} ({a.reached}/{len(a.runs)})"
             seeds = f"{len(a.runs)} ({', '.join(map(str, a.seeds))})"
+            n_stopped = sum(r.stopped is not None for r in a.runs)
+            if n_stopped:
+                seeds += f", {n_stopped} stopped"
             lines.append(
                 f"| {a.algo} | {seeds} | {_fmt_ci(float(a.final.mean()), a.final_ci)} | "
                 f"{to_threshold} | {_fmt_ci(float(a.auc.mean()), a.auc_ci)} | "

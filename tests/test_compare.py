@@ -87,16 +87,27 @@ def test_a_folder_with_other_settings_is_refused(tmp_path):
     plan_study(["CartPole"], ["hapg"], [0], tmp_path, total_steps=5000, settings=HAPG_TINY)
 
 
-def test_a_failed_job_is_reported_and_the_others_finish(tmp_path):
+def test_a_stopped_job_and_a_failed_one_are_reported_and_the_others_finish(tmp_path):
     from envs_for_tests import NAN_ENV_ID
 
     study = plan_study(
         ["CartPole", NAN_ENV_ID], ["reinforce"], [0], tmp_path, total_steps=1200,
         settings={"batch_size": 400, "horizon": 50},
     )  # fmt: skip
+    # A folder whose config.json is damaged: the job cannot even start.
+    broken = plan_study(
+        ["CartPole"], ["reinforce"], [1], tmp_path, total_steps=1200,
+        settings={"batch_size": 400, "horizon": 50},
+    )  # fmt: skip
+    job = broken.jobs[0]
+    job.run_dir.mkdir(parents=True)
+    (job.run_dir / "checkpoint.npz").write_text("not a checkpoint")
+    study.jobs.append(job)
     results = run_study(study, jobs=1)
-    assert [r.status for r in results] == ["done", "failed"]
+    # A TrainingError is a result of the study (the run stopped); anything else is a failure.
+    assert [r.status for r in results] == ["done", "stopped", "failed"]
     assert "not finite" in (results[1].error or "")
+    assert "damaged or not a hapg checkpoint" in (results[2].error or "")
 
 
 def test_unknown_backend_and_bad_job_counts_are_errors(tmp_path):

@@ -549,7 +549,7 @@ def test_report_errors_name_the_folder(tmp_path, study):
 
 def test_linked_run_folders_are_found_once(tmp_path):
     """A study may link runs it shares with another study; links are followed, loops are not."""
-    from hapg.report import _run_folders
+    from hapg.report import _run_sources
 
     real = tmp_path / "other" / "run"
     real.mkdir(parents=True)
@@ -560,4 +560,4 @@ def test_linked_run_folders_are_found_once(tmp_path):
     (study / "linked").symlink_to(real)
     (study / "again").symlink_to(real)
     (study / "loop").symlink_to(study)
-    assert len(_run_folders(study)) == 1
+    assert len(_run_sources(study)) == 1

@@ -1,0 +1,221 @@
+"""Compact summaries of finished runs, from which ``hapg plot`` rebuilds a study's report.
+
+    hapg compare ... --summaries DIR     # one summary per finished job, as it finishes
+    hapg plot DIR                        # the report, from the summaries alone
+
+A run folder holds checkpoints, TensorBoard files and a progress.csv of thousands of rows; a
+long study's folders do not fit in git and do not survive a lost machine. A summary is one
+small JSON file per run (about 3 KB) that keeps what a report needs:
+
+- ``method``: the name the report groups the run under (its method name, or a study's own
+  label for one configuration, such as ``svrpg@lr0.0015-rtg``);
+- ``config``: every setting of the run (:class:`hapg.config.RunConfig`), seed included, and
+  the commit of hapg that ran it;
+- ``curve``: the episode return on a fixed probe grid: the first logged point (the initial
+  policy's return), then the last value logged at or before each of :data:`CURVE_POINTS`
+  evenly spaced probe counts up to the budget (``config.total_steps``), the convention of
+  :func:`hapg.stats.align`;
+- ``final_return`` (the mean of the returns logged in the last 10 % of the probes, from every
+  logged row), ``num_timesteps``, ``wall_seconds`` and ``env_seconds``;
+- ``stopped``: None, or the message of the error that stopped the run before its budget (a
+  :class:`hapg.TrainingError`, such as an importance log-weight past ``max_log_weight``). A
+  stopped run's curve carries its last logged return to the budget, so that it still counts
+  at every probe count; the report says how many runs stopped.
+
+The report reads a summary exactly as it reads a run folder whose progress.csv had only the
+curve's rows, so a report rebuilt from summaries is a deterministic function of them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapg import stats
+from hapg.config import method_name
+from hapg.presets import task_name
+
+__all__ = [
+    "CURVE_POINTS",
+    "FORMAT",
+    "STOPPED_NAME",
+    "SUMMARY_SUFFIX",
+    "read_summary",
+    "summarize_run",
+    "summary_path",
+    "write_summary",
+]
+
+FORMAT = "hapg-run-summary/1"
+SUMMARY_SUFFIX = ".summary.json"
+CURVE_POINTS = 200
+"""Grid points of a summary's curve (the report's own grid has as many)."""
+STOPPED_NAME = "stopped.json"
+"""The file a study writes into a run folder whose run stopped on an error (hapg.compare)."""
+
+PROBES = "time/system_probes"
+RETURN = "rollout/ep_rew_mean"
+ELAPSED = "time/time_elapsed"
+ENV_SECONDS = "time/env_seconds"
+FINAL_FRACTION = 0.1
+
+
+def _significant(x: float) -> float:
+    """x to 10 significant digits: far below any difference a report shows, and short."""
+    return float(f"{x:.10g}")
+
+
+def _read_progress(path: Path) -> tuple[list[dict[str, str]], list[str]]:
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            return list(reader), list(reader.fieldnames or [])
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise ValueError(f"{path}: not a readable CSV file ({error})") from None
+
+
+def _column(rows: list[dict[str, str]], name: str, path: Path) -> list[float]:
+    values = []
+    for line, row in enumerate(rows, start=2):
+        text = row.get(name) or ""
+        if text == "":
+            continue
+        try:
+            values.append(float(text))
+        except ValueError:
+            raise ValueError(f"{path}: line {line}, {name}: not a number: {text!r}") from None
+    return values
+
+
+def summarize_run(run_dir: str | Path, method: str | None = None) -> dict[str, Any]:
+    """The summary of the run in ``run_dir`` (a folder ``hapg train`` or ``hapg compare`` wrote).
+
+    ``method`` names the run in reports (default: its method name, as ``hapg compare`` files
+    it). A run folder with a ``stopped.json`` is summarized as stopped. Raises ValueError
+    naming the file when the run's files are missing or malformed, or when it has logged no
+    return yet.
+    """
+    folder = Path(run_dir)
+    config_path, progress_path = folder / "config.json", folder / "progress.csv"
+    try:
+        record = json.loads(config_path.read_text())
+        config = record["config"]
+        env, algo, seed, budget = (
+            config["env"],
+            config["algo"],
+            config["seed"],
+            config["total_steps"],
+        )
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as error:
+        raise ValueError(
+            f"{config_path}: expected the config.json of a hapg run ({type(error).__name__}: "
+            f"{error})"
+        ) from None
+    rows, columns = _read_progress(progress_path)
+    for name in (PROBES, RETURN):
+        if name not in columns:
+            raise ValueError(f"{progress_path}: no {name} column")
+    pairs = [
+        (float(row[PROBES]), float(row[RETURN]))
+        for row in rows
+        if row.get(PROBES) not in ("", None) and row.get(RETURN) not in ("", None)
+    ]
+    if not pairs:
+        raise ValueError(f"{progress_path}: no row with both {PROBES} and {RETURN}")
+    probes, returns = (np.array(column, dtype=np.float64) for column in zip(*pairs, strict=True))
+    if not (np.all(np.isfinite(probes)) and np.all(np.isfinite(returns))):
+        raise ValueError(f"{progress_path}: a probe count or a return is not a finite number")
+    stopped = None
+    stopped_path = folder / STOPPED_NAME
+    if stopped_path.exists():
+        try:
+            stopped = str(json.loads(stopped_path.read_text())["error"])
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+            raise ValueError(f"{stopped_path}: not a stop record ({e})") from None
+    elif probes[-1] < budget:
+        raise ValueError(
+            f"{folder}: the run has {probes[-1]:.0f} of its {budget} probes and did not stop on "
+            "an error; finish it (hapg compare resumes) before summarizing it"
+        )
+    grid = np.linspace(budget / CURVE_POINTS, budget, CURVE_POINTS)
+    grid = grid[grid >= probes[0]]
+    index = np.searchsorted(probes, grid, side="right") - 1  # last value seen (stats.align)
+    curve_probes = [float(probes[0]), *map(float, grid)]
+    curve_returns = [float(returns[0]), *map(float, returns[index])]
+    elapsed = _column(rows, ELAPSED, progress_path)
+    return {
+        "format": FORMAT,
+        "run": folder.name,
+        "method": method or method_name(algo, config),
+        "env": env,
+        "algo": algo,
+        "seed": seed,
+        "budget": budget,
+        "num_timesteps": int(probes[-1]),
+        "stopped": stopped,
+        "final_return": _significant(stats.final_return(probes, returns, FINAL_FRACTION)),
+        "wall_seconds": _significant(elapsed[-1]) if elapsed else None,
+        "env_seconds": _significant(math.fsum(_column(rows, ENV_SECONDS, progress_path))),
+        "curve": {
+            "probes": [_significant(p) for p in curve_probes],
+            "returns": [_significant(r) for r in curve_returns],
+        },
+        "config": config,
+        "git_commit": record.get("git_commit"),
+    }
+
+
+def summary_path(out_dir: str | Path, summary: dict[str, Any]) -> Path:
+    """Where :func:`write_summary` puts ``summary``: ``<task>-<method>-seed<seed>.summary.json``
+    in ``out_dir``, one file per (task, method, seed), the key a report counts a run by."""
+    task = task_name(summary["env"]) or summary["env"]
+    name = re.sub(r"[^A-Za-z0-9@._=-]+", "_", f"{task}-{summary['method']}-seed{summary['seed']}")
+    return Path(out_dir) / f"{name}{SUMMARY_SUFFIX}"
+
+
+def write_summary(run_dir: str | Path, out_dir: str | Path, method: str | None = None) -> Path:
+    """Write the summary of ``run_dir`` into ``out_dir`` (made if missing); returns its path.
+
+    The file is replaced whole (written to a temporary name, then renamed), so a study
+    stopped mid-write never leaves half a summary.
+    """
+    summary = summarize_run(run_dir, method)
+    path = summary_path(out_dir, summary)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, separators=(",", ":")) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_summary(path: str | Path) -> dict[str, Any]:
+    """A summary file, checked: raises ValueError naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        summary = json.loads(path.read_text())
+        if summary.get("format") != FORMAT:
+            raise ValueError(f"format is {summary.get('format')!r}, expected {FORMAT!r}")
+        curve = summary["curve"]
+        probes = np.array(curve["probes"], dtype=np.float64)
+        returns = np.array(curve["returns"], dtype=np.float64)
+        for key, kind in (("method", str), ("env", str), ("seed", int), ("budget", int)):
+            if not isinstance(summary[key], kind) or isinstance(summary[key], bool):
+                raise ValueError(f"{key} is {summary[key]!r}, expected {kind.__name__}")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as error:
+        raise ValueError(f"{path}: not a run summary ({type(error).__name__}: {error})") from None
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: not a run summary ({type(error).__name__}: {error})") from None
+    if probes.ndim != 1 or probes.shape != returns.shape or probes.size == 0:
+        raise ValueError(f"{path}: curve.probes and curve.returns must be lists of one length")
+    if not (np.all(np.isfinite(probes)) and np.all(np.isfinite(returns))):
+        raise ValueError(f"{path}: the curve has a value that is not a finite number")
+    if np.any(np.diff(probes) < 0):
+        raise ValueError(f"{path}: curve.probes decreases")
+    summary["curve"] = {"probes": probes, "returns": returns}
+    return summary

@@ -1,0 +1,468 @@
+"""The fair study of the family: every method tuned alike, then run on the evaluation seeds.
+
+    python studies/family_study.py plan                 # every stage: its jobs and its cost
+    python studies/family_study.py run tune-cartpole    # one stage (resumes; --jobs 2)
+    python studies/family_study.py picks                # each method's pick, from the summaries
+    python studies/family_study.py report               # hapg plot of the evaluation summaries
+
+docs/study-protocol.md is the protocol this script carries out, written and committed before
+any evaluation run; the grid, the seeds, the pick rule and the stages below are its code, and
+neither may change once evaluation has started. Every finished run's summary goes under
+``docs/results/family-study/{tune,evaluate}/<stage>/`` (hapg.summaries) as it finishes; the picks and the
+report are made from those summaries alone, so that the study survives losing its run folders
+(``runs/family-study/``, which are not committed).
+
+A stage that needs picks from an earlier one refuses to start until that stage is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+SUMMARIES = ROOT / "docs" / "results" / "family-study"
+RUNS = ROOT / "runs" / "family-study"
+
+METHODS = (
+    "reinforce", "hapg", "svrpg", "srvrpg", "stormpg", "pagepg", "ismbpg", "hambpg", "harpg",
+    "nharpg",
+)  # fmt: skip
+TUNING_SEEDS = (100, 101)
+EVALUATION_SEEDS = tuple(range(10))
+STEP_MULTIPLIERS = (0.1, 0.3, 1.0, 3.0)
+"""Each method's step size is its default preset's times these: a factor of 30 in log steps."""
+
+# Seconds of one run on one core, measured in the quick study (docs/results.md; the mean of the
+# HAPG and REINFORCE runs, scaled to Table 1's budget), for the cost estimates of `plan`.
+SECONDS_PER_RUN = {
+    "CartPole": 20, "Reacher-v5": 115, "Swimmer-v5": 140, "Walker2d-v5": 650,
+    "Humanoid-v5": 1750, "HumanoidStandup-v5": 1850,
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One setting of a method that the study runs: its label and its settings for a task."""
+
+    algo: str
+    label: str
+    """The name its runs are filed and reported under, e.g. ``svrpg@rtg-b2-x0.3``."""
+    preset: str
+    overrides: tuple[tuple[str, Any], ...]
+
+    def settings(self) -> dict[str, Any]:
+        return dict(self.overrides)
+
+
+def _step_settings(algo: str, task: str, multiplier: float) -> dict[str, Any]:
+    """The default preset's step size for ``algo`` on ``task``, times ``multiplier``."""
+    from hapg.presets import make_config
+
+    base = make_config(task, algo, preset="default")
+    if algo in ("ismbpg", "hambpg"):
+        # η_t = k / (m + Σ‖ĝ‖²)^{1/3}; c scales as 1/k² so that β_1 = c η_0² stays as the
+        # default preset has it (benchmarks/family_settings.py).
+        k = _round(base.mbpg_k * multiplier)
+        return {"mbpg_k": k, "mbpg_c": _round(base.mbpg_c * (base.mbpg_k / k) ** 2)}
+    return {"lr": _round(base.lr * multiplier)}
+
+
+def _round(x: float) -> float:
+    """12 significant digits: 0.005, not 0.005000000000000001, in config.json."""
+    return float(f"{x:.12g}")
+
+
+def _variant_settings(algo: str, task: str, variant: str) -> dict[str, Any]:
+    """The variants of the protocol: Ψ (``fs`` from the start, ``rtg`` reward-to-go) and, for
+    REINFORCE, centred advantages on (``c``) or off (``nc``); for the other methods, the
+    preset's batch sizes (``b1``) or both doubled (``b2``)."""
+    from hapg.presets import make_config
+
+    psi, second = variant.split("-")
+    settings: dict[str, Any] = {"psi": {"fs": "from_start", "rtg": "reward_to_go"}[psi]}
+    if algo == "reinforce":
+        settings["center_adv"] = second == "c"
+    elif second == "b2":
+        base = make_config(task, algo, preset="default")
+        settings |= {"m0": 2 * base.m0, "m": 2 * base.m}
+    return settings
+
+
+def variants(algo: str) -> tuple[str, ...]:
+    second = ("c", "nc") if algo == "reinforce" else ("b1", "b2")
+    return tuple(f"{psi}-{b}" for b in second for psi in ("fs", "rtg"))
+
+
+def grid_configuration(algo: str, task: str, variant: str, multiplier: float) -> Configuration:
+    settings = _variant_settings(algo, task, variant) | _step_settings(algo, task, multiplier)
+    return Configuration(
+        algo, f"{algo}@{variant}-x{multiplier:g}", "default", tuple(sorted(settings.items()))
+    )
+
+
+def paper_configuration(algo: str) -> Configuration | None:
+    from hapg.presets import PAPER_UNAVAILABLE
+
+    if algo in PAPER_UNAVAILABLE:
+        return None
+    return Configuration(algo, f"{algo}@paper", "paper", ())
+
+
+# --- The stages -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    kind: str  # "tune" or "evaluate"
+    task: str
+    seeds: tuple[int, ...]
+    budget: int
+
+
+def _budget(task: str) -> int:
+    from hapg.presets import TABLE_1
+
+    return TABLE_1[task].total_steps
+
+
+STAGES = {
+    s.name: s
+    for s in (
+        Stage("tune-cartpole", "tune", "CartPole", TUNING_SEEDS, _budget("CartPole")),
+        Stage("tune-reacher", "tune", "Reacher-v5", TUNING_SEEDS, _budget("Reacher-v5")),
+        Stage("eval-cartpole", "evaluate", "CartPole", EVALUATION_SEEDS, _budget("CartPole")),
+        Stage("eval-reacher", "evaluate", "Reacher-v5", EVALUATION_SEEDS, _budget("Reacher-v5")),
+        Stage("eval-swimmer", "evaluate", "Swimmer-v5", EVALUATION_SEEDS, _budget("Swimmer-v5")),
+        Stage("eval-walker2d", "evaluate", "Walker2d-v5", EVALUATION_SEEDS, _budget("Walker2d-v5")),
+        Stage("eval-humanoid", "evaluate", "Humanoid-v5", (0, 1, 2), _budget("Humanoid-v5")),
+        Stage("eval-humanoidstandup", "evaluate", "HumanoidStandup-v5", (0, 1, 2),
+              _budget("HumanoidStandup-v5")),
+    )
+}  # fmt: skip
+
+
+def stage_configurations(stage: Stage) -> list[Configuration]:
+    """The configurations a stage runs: the protocol's rules, in code."""
+    if stage.name == "tune-cartpole":
+        # Every method: its paper preset (where there is one) and 4 variants × 4 step sizes.
+        configs = []
+        for algo in METHODS:
+            paper = paper_configuration(algo)
+            configs += [paper] if paper else []
+            configs += [
+                grid_configuration(algo, stage.task, v, x)
+                for v in variants(algo)
+                for x in STEP_MULTIPLIERS
+            ]
+        return configs
+    if stage.name == "tune-reacher":
+        # Ψ × 4 step sizes, at the batch (or centring) axis each method picked on the cart-pole,
+        # and its paper preset.
+        picks = picks_of("tune-cartpole")
+        configs = []
+        for algo in METHODS:
+            paper = paper_configuration(algo)
+            configs += [paper] if paper else []
+            second = _variant_of(picks[algo]).split("-")[1] if picks[algo] != "paper" else None
+            seconds = (second,) if second else (("c",) if algo == "reinforce" else ("b1",))
+            configs += [
+                grid_configuration(algo, stage.task, f"{psi}-{b}", x)
+                for b in seconds
+                for psi in ("fs", "rtg")
+                for x in STEP_MULTIPLIERS
+            ]
+        return configs
+    return evaluation_configurations(stage)
+
+
+def _variant_of(label_suffix: str) -> str:
+    """``rtg-b2-x0.3`` → ``rtg-b2``."""
+    return label_suffix.rsplit("-", 1)[0]
+
+
+def _multiplier_of(label_suffix: str) -> float:
+    return float(label_suffix.rsplit("-x", 1)[1])
+
+
+def _carried(algo: str, task: str, pick: str) -> Configuration:
+    """A pick (``paper`` or a grid point's ``variant-xM``) made on another task, for ``task``:
+    the same variant and the same multiple of ``task``'s own default step size."""
+    if pick == "paper":
+        paper = paper_configuration(algo)
+        assert paper is not None
+        return paper
+    return grid_configuration(algo, task, _variant_of(pick), _multiplier_of(pick))
+
+
+def evaluation_configurations(stage: Stage) -> list[Configuration]:
+    cartpole = stage.task == "CartPole"
+    picks = picks_of("tune-cartpole" if cartpole else "tune-reacher")
+    fixed = [paper_configuration("hapg"), paper_configuration("reinforce")]
+    everyone = [_carried(algo, stage.task, picks[algo]) for algo in METHODS]
+    if stage.task in ("CartPole", "Reacher-v5"):
+        chosen = everyone
+    else:
+        # The heavier tasks run REINFORCE and the methods that did best on the lighter ones.
+        ranked_on, n_best = {
+            "Swimmer-v5": (("eval-cartpole", "eval-reacher"), 3),
+            "Walker2d-v5": (("eval-cartpole", "eval-reacher", "eval-swimmer"), 2),
+        }.get(stage.task, (("eval-cartpole", "eval-reacher", "eval-swimmer", "eval-walker2d"), 1))
+        others = [algo for algo in ranking(ranked_on) if algo != "reinforce"]
+        keep = ["reinforce", *others[:n_best]]
+        chosen = [c for c in everyone if c.algo in keep]
+        if stage.task == "Walker2d-v5":
+            fixed = [paper_configuration("hapg")]
+        elif stage.task != "Swimmer-v5":  # the Humanoids
+            fixed = []
+    out: list[Configuration] = []
+    for c in [*chosen, *(f for f in fixed if f is not None)]:
+        if all(c.label != o.label for o in out):
+            out.append(c)
+    return out
+
+
+# --- Picks and rankings from the summaries ---------------------------------------------------
+
+
+def _summaries(stage_name: str) -> list[dict[str, Any]]:
+    from hapg.summaries import SUMMARY_SUFFIX, read_summary
+
+    folder = SUMMARIES / STAGES[stage_name].kind / stage_name
+    return [read_summary(p) for p in sorted(folder.glob(f"*{SUMMARY_SUFFIX}"))]
+
+
+def _auc(summary: dict[str, Any]) -> float:
+    """The mean of the run's curve over its budget (the summary's evenly spaced grid points
+    after its first logged one): the area under the curve divided by the budget."""
+    return float(np.mean(summary["curve"]["returns"][1:]))
+
+
+def _stage_complete(stage: Stage) -> bool:
+    expected = {(c.label, seed) for c in stage_configurations(stage) for seed in stage.seeds}
+    have = {(s["method"], s["seed"]) for s in _summaries(stage.name)}
+    return expected <= have
+
+
+def scores(stage_name: str) -> dict[str, dict[str, Any]]:
+    """Per configuration of a finished stage: its mean AUC over seeds and how many runs stopped."""
+    table: dict[str, dict[str, Any]] = {}
+    for s in _summaries(stage_name):
+        row = table.setdefault(s["method"], {"aucs": [], "stopped": 0, "algo": s["algo"]})
+        row["aucs"].append(_auc(s))
+        row["stopped"] += s["stopped"] is not None
+    for row in table.values():
+        row["auc"] = float(np.mean(row["aucs"]))
+    return table
+
+
+def picks_of(stage_name: str) -> dict[str, str]:
+    """Each method's pick on a finished tuning stage, as ``paper`` or ``variant-xM``.
+
+    The rule (docs/study-protocol.md): the highest mean AUC over the tuning seeds among the
+    configurations none of whose tuning runs stopped; if every configuration of a method had a
+    run stop, the highest mean AUC over all of them (a stopped run's curve keeps its last
+    return). Ties go to the smaller step size, then to the label's order.
+    """
+    stage = STAGES[stage_name]
+    if not _stage_complete(stage):
+        raise SystemExit(
+            f"{stage_name} is not complete: run `python studies/family_study.py run {stage_name}`"
+        )
+    table = scores(stage_name)
+    picks: dict[str, str] = {}
+    for algo in METHODS:
+        rows = {label: row for label, row in table.items() if row["algo"] == algo}
+        clean = {label: row for label, row in rows.items() if row["stopped"] == 0} or rows
+
+        def key(label: str, eligible: dict[str, Any] = clean) -> tuple[float, float, str]:
+            suffix = label.split("@", 1)[1]
+            step = _multiplier_of(suffix) if suffix != "paper" else math.inf
+            return (-eligible[label]["auc"], step, label)
+
+        picks[algo] = min(clean, key=key).split("@", 1)[1]
+    return picks
+
+
+def ranking(stage_names: Iterable[str]) -> list[str]:
+    """Methods by their mean normalized AUC over finished evaluation stages, best first; only
+    the methods that ran in every one of those stages are ranked.
+
+    On each task a method's score is its picked configuration's mean AUC over the evaluation
+    seeds, normalized as (AUC − R0) / (R_ref − R0): R0 is the mean first logged return over all
+    of the task's runs (the initial policies, the same for every method on a seed), R_ref is
+    the mean final return of REINFORCE's pick. 1 is REINFORCE's final return all along.
+    """
+    names = list(stage_names)
+    per_task: dict[str, dict[str, float]] = {}
+    for name in names:
+        stage = STAGES[name]
+        if not _stage_complete(stage):
+            raise SystemExit(
+                f"{name} is not complete: run `python studies/family_study.py run {name}`"
+            )
+        summaries = _summaries(name)
+        picks = picks_of("tune-cartpole" if stage.task == "CartPole" else "tune-reacher")
+        picked = {f"{algo}@{pick}": algo for algo, pick in picks.items()}
+        r0 = float(np.mean([s["curve"]["returns"][0] for s in summaries]))
+        ref_label = f"reinforce@{picks['reinforce']}"
+        r_ref = float(np.mean([s["final_return"] for s in summaries if s["method"] == ref_label]))
+        aucs: dict[str, list[float]] = {}
+        for s in summaries:
+            if s["method"] in picked:
+                aucs.setdefault(picked[s["method"]], []).append(_auc(s))
+        for algo, values in aucs.items():
+            per_task.setdefault(algo, {})[name] = (float(np.mean(values)) - r0) / (r_ref - r0)
+    means = {
+        a: float(np.mean(list(t.values()))) for a, t in per_task.items() if len(t) == len(names)
+    }
+    return sorted(means, key=lambda algo: (-means[algo], algo))
+
+
+# --- Running --------------------------------------------------------------------------------
+
+
+def stage_jobs(stage: Stage) -> list[Any]:
+    from hapg.compare import plan_study
+
+    jobs = []
+    for c in stage_configurations(stage):
+        planned = plan_study(
+            [stage.task], [c.algo], stage.seeds, RUNS / stage.name / c.label,
+            preset=c.preset, total_steps=stage.budget, settings=c.settings(),
+        )  # fmt: skip
+        jobs += [replace(job, method=c.label) for job in planned.jobs]
+    return jobs
+
+
+def run_stage(stage: Stage, n_jobs: int) -> int:
+    from hapg.compare import Study, run_study, terminate_as_interrupt
+    from hapg.summaries import summary_path
+
+    summaries = SUMMARIES / stage.kind / stage.name
+    planned = stage_jobs(stage)
+    # A run with a committed summary is finished, even where its folder is gone.
+    jobs = [
+        job
+        for job in planned
+        if not summary_path(
+            summaries, {"env": job.config.env, "method": job.method, "seed": job.config.seed}
+        ).exists()
+    ]
+    total = len(jobs)
+    print(
+        f"{stage.name}: {len(planned)} runs, {len(planned) - total} summarized already; "
+        f"the other {total}: about {_hours(stage, total):.1f} h on 2 cores",
+        flush=True,
+    )
+    done = 0
+
+    def report(result: Any) -> None:
+        nonlocal done
+        done += 1
+        detail = result.status
+        if result.status in ("done", "stopped"):
+            detail += f" in {result.seconds:.0f} s"
+        if result.error:
+            detail += f": {result.error}"
+        print(f"[{done}/{total}] {result.label}: {detail}", flush=True)
+
+    terminate_as_interrupt()
+    study = Study(RUNS / stage.name, jobs)
+    try:
+        results = run_study(study, jobs=n_jobs, on_result=report, summaries=summaries)
+    except KeyboardInterrupt:
+        print("interrupted: run the same command again to finish the stage", file=sys.stderr)
+        return 130
+    failed = [r for r in results if r.status == "failed"]
+    for r in failed:
+        print(f"failed: {r.label}: {r.error}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _hours(stage: Stage, runs: int) -> float:
+    return runs * SECONDS_PER_RUN[stage.task] / 2 / 3600
+
+
+def plan() -> None:
+    total = 0.0
+    for stage in STAGES.values():
+        try:
+            n = len(stage_configurations(stage)) * len(stage.seeds)
+            note = ""
+        except SystemExit as e:
+            n, note = _planned_runs(stage), f" (configurations wait on: {e})"
+        hours = _hours(stage, n)
+        total += hours
+        print(f"{stage.name:22s} {n:4d} runs  ≈ {hours:5.1f} h{note}")
+    print(f"{'total':22s}            ≈ {total:5.1f} h on 2 cores")
+
+
+def _planned_runs(stage: Stage) -> int:
+    """Runs of a stage whose configurations depend on picks not made yet (the protocol's counts)."""
+    papers = sum(paper_configuration(a) is not None for a in METHODS)
+    per_stage = {
+        "tune-reacher": papers + 8 * len(METHODS),
+        "eval-cartpole": len(METHODS) + 2,
+        "eval-reacher": len(METHODS) + 2,
+        "eval-swimmer": 1 + 3 + 2,
+        "eval-walker2d": 1 + 2 + 1,
+        "eval-humanoid": 2,
+        "eval-humanoidstandup": 2,
+    }
+    return per_stage[stage.name] * len(stage.seeds)
+
+
+def print_picks() -> None:
+    for name in ("tune-cartpole", "tune-reacher"):
+        stage = STAGES[name]
+        if not _summaries(name):
+            print(f"{name}: no summaries yet")
+            continue
+        table = scores(name)
+        print(f"## {name}")
+        for label in sorted(table):
+            row = table[label]
+            aucs = " ".join(f"{a:9.2f}" for a in row["aucs"])
+            print(f"{label:30s} {aucs}  mean {row['auc']:9.2f}  stopped {row['stopped']}")
+        if _stage_complete(stage):
+            print(json.dumps(picks_of(name), indent=1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("plan", help="every stage's runs and cost")
+    run = commands.add_parser("run", help="run (or resume) one stage")
+    run.add_argument("stage", choices=sorted(STAGES))
+    run.add_argument("--jobs", type=int, default=2)
+    commands.add_parser("picks", help="the tuning scores and picks, from the summaries")
+    report = commands.add_parser("report", help="hapg plot of every evaluation stage's summaries")
+    report.add_argument(
+        "--out", type=Path, default=ROOT / "docs" / "results" / "family-study-report"
+    )
+    args = parser.parse_args(argv)
+    if args.command == "plan":
+        plan()
+        return 0
+    if args.command == "run":
+        return run_stage(STAGES[args.stage], args.jobs)
+    if args.command == "picks":
+        print_picks()
+        return 0
+    from hapg.cli import main as hapg_main
+
+    return hapg_main(["plot", str(SUMMARIES / "evaluate"), "--out", str(args.out)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""Run summaries (hapg.summaries): what they keep, stopped runs, and a report from them alone."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from envs_for_tests import NAN_ENV_ID
+
+from hapg import stats
+from hapg.cli import main
+from hapg.compare import plan_study, run_study
+from hapg.report import find_runs, write_report
+from hapg.summaries import CURVE_POINTS, read_summary, summarize_run, write_summary
+
+TINY = {"m0": 600, "m": 150, "epoch_length": 3, "batch_size": 400}
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> tuple[Path, Path]:
+    """A finished tiny cart-pole study (2 methods × 2 seeds) and the summaries it wrote."""
+    root = tmp_path_factory.mktemp("summaries")
+    study = plan_study(
+        ["CartPole"], ["hapg", "reinforce"], range(2), root / "runs", total_steps=3000,
+        settings=TINY,
+    )  # fmt: skip
+    results = run_study(study, jobs=2, summaries=root / "summaries")
+    assert [r.status for r in results] == ["done"] * 4
+    return root / "runs", root / "summaries"
+
+
+def logged(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    with (run_dir / "progress.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["rollout/ep_rew_mean"]]
+    return (
+        np.array([float(r["time/system_probes"]) for r in rows]),
+        np.array([float(r["rollout/ep_rew_mean"]) for r in rows]),
+    )
+
+
+def test_a_summary_keeps_the_curve_on_its_grid_and_the_final_return(finished):
+    runs, summaries = finished
+    for run_dir in sorted(runs.iterdir()):
+        if not run_dir.is_dir():
+            continue
+        summary = read_summary(summaries / f"{run_dir.name}.summary.json")
+        probes, returns = logged(run_dir)
+        budget = summary["budget"]
+        assert budget == 3000 and summary["num_timesteps"] == int(probes[-1]) >= budget
+        grid = np.linspace(budget / CURVE_POINTS, budget, CURVE_POINTS)
+        grid = grid[grid >= probes[0]]
+        curve = summary["curve"]
+        # The first logged point, then the last value seen at each grid point: stats.align's
+        # convention, to the 10 significant digits a summary keeps: rounding d.ddddddddd × 10^e
+        # moves it by at most half a unit of its last digit, 5e-10 of it, relatively.
+        np.testing.assert_array_equal(curve["probes"][1:], grid)
+        assert (curve["probes"][0], curve["returns"][0]) == (probes[0], pytest.approx(returns[0]))
+        expected = stats.align([(probes, returns)], grid)[0]
+        np.testing.assert_allclose(curve["returns"][1:], expected, rtol=5e-10)
+        assert summary["final_return"] == pytest.approx(
+            stats.final_return(probes, returns, 0.1), rel=5e-10
+        )
+        assert summary["config"]["seed"] == summary["seed"]
+        assert summary["stopped"] is None and summary["wall_seconds"] > 0
+
+
+def test_the_report_from_summaries_alone_has_every_run(finished, tmp_path):
+    _, summaries = finished
+    copy = tmp_path / "summaries"
+    shutil.copytree(summaries, copy)  # no run folder anywhere near it
+    found = find_runs(copy)
+    assert sorted((r.algo, r.seed) for r in found) == [
+        ("hapg", 0), ("hapg", 1), ("reinforce", 0), ("reinforce", 1)
+    ]  # fmt: skip
+    assert main(["plot", str(copy), "--out", str(tmp_path / "report"), "--n-boot", "200"]) == 0
+    text = (tmp_path / "report" / "results.md").read_text()
+    assert "| hapg | 2 (0, 1) |" in text and "| reinforce | 2 (0, 1) |" in text
+    # A deterministic function of the summaries: a second report is byte for byte the same.
+    again = write_report(copy, tmp_path / "again", n_boot=200)
+    assert again[-1].read_text() == text
+
+
+def test_a_folder_and_its_own_summary_would_count_a_seed_twice(finished, tmp_path):
+    runs, summaries = finished
+    mixed = tmp_path / "mixed"
+    shutil.copytree(runs / "CartPole-hapg-seed0", mixed / "CartPole-hapg-seed0")
+    shutil.copy(summaries / "CartPole-hapg-seed0.summary.json", mixed)
+    with pytest.raises(ValueError, match="seed 0"):
+        find_runs(mixed)
+
+
+def test_a_stopped_run_is_summarized_as_stopped_and_not_run_again(tmp_path):
+    # NanAfter's rewards turn NaN after 300 steps: REINFORCE stops at its fourth batch of 100.
+    study = plan_study(
+        [NAN_ENV_ID], ["reinforce"], [0], tmp_path / "runs", total_steps=2000,
+        settings={"batch_size": 100, "checkpoint_every": 1},
+    )  # fmt: skip
+    first = run_study(study, jobs=1, summaries=tmp_path / "summaries")
+    assert first[0].status == "stopped" and "not finite" in (first[0].error or "")
+    record = json.loads((study.jobs[0].run_dir / "stopped.json").read_text())
+    assert record["num_timesteps"] == first[0].num_timesteps < 2000
+    again = run_study(study, jobs=1, summaries=tmp_path / "summaries")
+    assert again[0].status == "skipped"
+    summary = read_summary(next((tmp_path / "summaries").iterdir()))
+    assert "not finite" in summary["stopped"]
+    curve = summary["curve"]
+    assert curve["probes"][-1] == 2000  # carried to the budget, at the last logged return
+    assert curve["returns"][-1] == pytest.approx(logged(study.jobs[0].run_dir)[1][-1])
+    [run] = find_runs(tmp_path / "summaries")
+    assert run.stopped is not None
+
+
+def test_an_unfinished_run_is_not_summarized(tmp_path):
+    study = plan_study(
+        ["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=2000,
+        settings={"batch_size": 400},
+    )  # fmt: skip
+    import hapg
+
+    job = study.jobs[0]
+    hapg.algos.ALGORITHMS["reinforce"].from_config(job.config, job.run_dir, verbose=0).learn(800)
+    with pytest.raises(ValueError, match="of its 2000 probes"):
+        summarize_run(job.run_dir)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("{", "not a run summary"),
+        ('{"format": "other"}', "format is 'other'"),
+        ('{"format": "hapg-run-summary/1", "curve": {"probes": [1], "returns": [1]}}', "method"),
+    ],
+)
+def test_a_damaged_summary_is_an_error_naming_the_file(tmp_path, text, match):
+    path = tmp_path / "x.summary.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match) as error:
+        read_summary(path)
+    assert str(path) in str(error.value)
+
+
+def test_a_summary_under_a_study_label(finished, tmp_path):
+    runs, _ = finished
+    path = write_summary(runs / "CartPole-hapg-seed0", tmp_path, method="hapg@lr0.1")
+    assert read_summary(path)["method"] == "hapg@lr0.1"
+    assert find_runs(tmp_path)[0].algo == "hapg@lr0.1"
