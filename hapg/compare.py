@@ -74,6 +74,8 @@ class JobResult:
     seconds: float = 0.0
     last_return: float | None = None
     error: str | None = None
+    run_dir: str = ""
+    """The job's run folder (labels repeat when a study files configurations in subfolders)."""
 
 
 @dataclass
@@ -166,6 +168,10 @@ def run_job(job: Job) -> JobResult:
     reports "stopped", and a re-run of the study skips it, since resuming would stop at the
     same iteration again, bit for bit.
     """
+    return replace(_run_job(job), run_dir=str(job.run_dir))
+
+
+def _run_job(job: Job) -> JobResult:
     import hapg
 
     hapg.set_num_threads(1)  # one core per job: the jobs are the parallelism
@@ -241,11 +247,11 @@ def run_study(
     study.out.mkdir(parents=True, exist_ok=True)
     _record_jobs(study)
     callback = on_result or (lambda result: None)
-    by_label = {job.label: job for job in study.jobs}
+    by_folder = {str(job.run_dir): job for job in study.jobs}
 
     def report(result: JobResult) -> JobResult:
         if summaries is not None and result.status in ("done", "skipped", "stopped"):
-            job = by_label[result.label]
+            job = by_folder[result.run_dir]
             try:
                 write_summary(job.run_dir, summaries, job.method)
             except ValueError as e:  # a run that stopped before it logged anything
@@ -257,8 +263,8 @@ def run_study(
         results = _run_ray(study.jobs, address, report)
     else:
         results = _run_local(study.jobs, jobs or mp.cpu_count(), report)
-    order = {job.label: i for i, job in enumerate(study.jobs)}
-    return sorted(results, key=lambda r: order[r.label])
+    order = {str(job.run_dir): i for i, job in enumerate(study.jobs)}
+    return sorted(results, key=lambda r: order[r.run_dir])
 
 
 def _record_jobs(study: Study) -> None:

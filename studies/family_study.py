@@ -374,7 +374,8 @@ def run_stage(stage: Stage, n_jobs: int) -> int:
             detail += f" in {result.seconds:.0f} s"
         if result.error:
             detail += f": {result.error}"
-        print(f"[{done}/{total}] {result.label}: {detail}", flush=True)
+        where = Path(result.run_dir).relative_to(RUNS / stage.name)
+        print(f"[{done}/{total}] {where}: {detail}", flush=True)
 
     terminate_as_interrupt()
     study = Study(RUNS / stage.name, jobs)

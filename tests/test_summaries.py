@@ -148,3 +148,25 @@ def test_a_summary_under_a_study_label(finished, tmp_path):
     path = write_summary(runs / "CartPole-hapg-seed0", tmp_path, method="hapg@lr0.1")
     assert read_summary(path)["method"] == "hapg@lr0.1"
     assert find_runs(tmp_path)[0].algo == "hapg@lr0.1"
+
+
+def test_configurations_in_subfolders_keep_their_own_summaries(tmp_path):
+    """A study that files two configurations of one method in subfolders has the same run
+    folder names twice; each finished run still gets its own summary under its own label."""
+    from dataclasses import replace
+
+    from hapg.compare import Study
+
+    jobs = []
+    for label, lr in (("reinforce@a", 0.05), ("reinforce@b", 0.01)):
+        planned = plan_study(
+            ["CartPole"], ["reinforce"], [0], tmp_path / "runs" / label, total_steps=800,
+            settings={"batch_size": 400, "lr": lr},
+        )  # fmt: skip
+        jobs += [replace(job, method=label) for job in planned.jobs]
+    assert jobs[0].label == jobs[1].label  # CartPole-reinforce-seed0, twice
+    results = run_study(Study(tmp_path / "runs", jobs), jobs=2, summaries=tmp_path / "s")
+    assert [r.status for r in results] == ["done", "done"]
+    assert [Path(r.run_dir) for r in results] == [job.run_dir for job in jobs]
+    lrs = {s["method"]: s["config"]["lr"] for s in map(read_summary, (tmp_path / "s").iterdir())}
+    assert lrs == {"reinforce@a": 0.05, "reinforce@b": 0.01}
