@@ -154,6 +154,12 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("--confidence", type=float, default=0.9, help="interval level (0.9)")
     plot.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples (2000)")
     plot.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (0)")
+    plot.add_argument(
+        "--reference",
+        metavar="NAME",
+        help="measure every method against this one: probes to its final return, normalized "
+        "scores, performance profiles (e.g. reinforce)",
+    )
     return parser
 
 
@@ -385,6 +391,7 @@ def _plot(args: argparse.Namespace) -> int:
         confidence=args.confidence,
         n_boot=args.n_boot,
         seed=args.seed,
+        reference=args.reference,
     )
     for path in paths:
         print(path)

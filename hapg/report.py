@@ -59,7 +59,7 @@ import os
 import re
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +137,13 @@ class AlgoResult:
     iqm_final_ci: tuple[float, float]
     to_threshold: tuple[float | None, ...]
     """Each seed's probes to the task's threshold (None: not reached, or no threshold)."""
+    ratio_to_reference: tuple[float, tuple[float, float]] | None = None
+    """Probes its mean curve needs to reach the reference's final return, over the
+    reference's own, with its interval (:func:`hapg.stats.probes_ratio_to_reference`)."""
+    normalized: FloatArray | None = None
+    """Each seed's final return normalized as (final − R0) / (R_ref − R0): R0 the task's
+    initial return, R_ref the reference's mean final return (None without a reference, or
+    when R_ref is not above R0)."""
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -165,6 +172,20 @@ class TaskResult:
     threshold: float | None
     threshold_note: str
     algos: dict[str, AlgoResult]
+    reference: str | None = None
+    """The algorithm the others are measured against on this task, if it ran here."""
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """One algorithm over the tasks where it and the reference ran: rliable's IQM of its
+    normalized final returns (see :attr:`AlgoResult.normalized`), with its stratified
+    bootstrap interval."""
+
+    algo: str
+    tasks: tuple[str, ...]
+    iqm: float
+    ci: tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -323,6 +344,7 @@ def _summarise_task(
     n_boot: int,
     seed: int,
     thresholds: Mapping[str, float],
+    reference: str | None = None,
 ) -> TaskResult:
     try:
         grid = stats.common_grid([(run.probes, run.returns) for run in runs], GRID_POINTS)
@@ -393,7 +415,18 @@ def _summarise_task(
             ),
             to_threshold=to_threshold,
         )
-    return TaskResult(task, envs, grid, shortest, initial, threshold, note, results)
+    if reference not in results:
+        return TaskResult(task, envs, grid, shortest, initial, threshold, note, results)
+    ref = results[reference]
+    ref_final = float(ref.final.mean())
+    for algo, a in results.items():
+        ratio = stats.probes_ratio_to_reference(
+            grid, a.curves, ref.curves, ref.final, THRESHOLD_WINDOW * end, confidence, n_boot,
+            metric_rng(seed, task, algo, "ratio", reference),
+        )  # fmt: skip
+        normalized = (a.final - initial) / (ref_final - initial) if ref_final > initial else None
+        results[algo] = replace(a, ratio_to_reference=ratio, normalized=normalized)
+    return TaskResult(task, envs, grid, shortest, initial, threshold, note, results, reference)
 
 
 def summarise(
@@ -403,41 +436,93 @@ def summarise(
     n_boot: int = 2000,
     seed: int = 0,
     thresholds: Mapping[str, float] | None = None,
+    reference: str | None = None,
 ) -> tuple[list[TaskResult], list[Comparison]]:
     """Every task's results (in Table 1's order, then by name) and the comparisons over tasks.
 
     ``thresholds`` maps a task name (or env id) to its probes-to-threshold return; tasks not
-    in it get the default rule of the module docstring.
+    in it get the default rule of the module docstring. With a ``reference`` algorithm, each
+    algorithm of a task where it ran gets its probes ratio and normalized final returns
+    against it, and the comparisons are of each algorithm with the reference only (rather
+    than of every pair).
     """
     if not runs:
         raise ValueError("runs: expected at least one run")
     by_task: dict[str, list[Run]] = {}
     for run in runs:
         by_task.setdefault(run.task, []).append(run)
+    algos = sorted({run.algo for run in runs}, key=_algo_order)
+    if reference is not None and reference not in algos:
+        raise ValueError(f"reference: no run is {reference!r} (the runs are {', '.join(algos)})")
     tasks = [
-        _summarise_task(task, by_task[task], confidence, n_boot, seed, thresholds or {})
+        _summarise_task(task, by_task[task], confidence, n_boot, seed, thresholds or {}, reference)
         for task in sorted(by_task, key=_task_order)
     ]
-    algos = sorted({run.algo for run in runs}, key=_algo_order)
+    if reference is None:
+        pairs = [(algo, other) for i, algo in enumerate(algos) for other in algos[i + 1 :]]
+    else:
+        pairs = [(algo, reference) for algo in algos if algo != reference]
     comparisons = []
-    for i, algo in enumerate(algos):
-        for other in algos[i + 1 :]:
-            both = [t for t in tasks if algo in t.algos and other in t.algos]
-            if not both:
-                continue
-            xs = [t.algos[algo].final for t in both]
-            ys = [t.algos[other].final for t in both]
-            rng = metric_rng(seed, "improvement", algo, other)
-            comparisons.append(
-                Comparison(
-                    algo,
-                    other,
-                    tuple(t.task for t in both),
-                    stats.probability_of_improvement(xs, ys),
-                    stats.probability_of_improvement_ci(xs, ys, confidence, n_boot, rng),
-                )
+    for algo, other in pairs:
+        both = [t for t in tasks if algo in t.algos and other in t.algos]
+        if not both:
+            continue
+        xs = [t.algos[algo].final for t in both]
+        ys = [t.algos[other].final for t in both]
+        rng = metric_rng(seed, "improvement", algo, other)
+        comparisons.append(
+            Comparison(
+                algo,
+                other,
+                tuple(t.task for t in both),
+                stats.probability_of_improvement(xs, ys),
+                stats.probability_of_improvement_ci(xs, ys, confidence, n_boot, rng),
             )
+        )
     return tasks, comparisons
+
+
+def _normalized(t: TaskResult, algo: str) -> FloatArray:
+    scores = t.algos[algo].normalized
+    assert scores is not None, (t.task, algo)
+    return scores
+
+
+def aggregate(
+    tasks: Sequence[TaskResult],
+    reference: str,
+    *,
+    confidence: float = 0.9,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> list[Aggregate]:
+    """Each algorithm's IQM of normalized final returns over the tasks where it and
+    ``reference`` ran (and the reference's final mean is above the initial return), with
+    rliable's stratified bootstrap interval; the tasks of :func:`summarise` with that
+    ``reference``."""
+    by_algo: dict[str, list[TaskResult]] = {}
+    for t in tasks:
+        for algo, a in t.algos.items():
+            if a.normalized is not None:
+                by_algo.setdefault(algo, []).append(t)
+    out = []
+    for algo in sorted(by_algo, key=_algo_order):
+        scores = [_normalized(t, algo) for t in by_algo[algo]]
+        out.append(
+            Aggregate(
+                algo,
+                tuple(t.task for t in by_algo[algo]),
+                stats.iqm(np.concatenate(scores)),
+                stats.stratified_bootstrap_ci(
+                    scores,
+                    stats.iqm,
+                    confidence,
+                    n_boot,
+                    metric_rng(seed, "aggregate-iqm", algo, reference),
+                ),
+            )
+        )
+    return out
 
 
 def _fmt(x: float) -> str:
@@ -466,6 +551,8 @@ def _results_md(
     confidence: float,
     n_boot: int,
     seed: int,
+    reference: str | None = None,
+    aggregates: Sequence[Aggregate] = (),
 ) -> str:
     level = f"{100 * confidence:g}%"
     n_runs = sum(len(a.runs) for t in tasks for a in t.algos.values())
@@ -492,6 +579,8 @@ def _results_md(
         "seeds) keeps its last logged return from there to the budget.",
         "",
     ]
+    if reference is not None:
+        lines += _reference_md(tasks, comparisons, reference, aggregates, level)
     header = (
         f"| algorithm | seeds | final return [{level} CI] | probes to threshold: median "
         f"(reached) | AUC [{level} CI] | IQM of final return [{level} CI] |"
@@ -547,6 +636,75 @@ def _results_md(
     return "\n".join(lines)
 
 
+def _fmt_ratio(ratio: tuple[float, tuple[float, float]] | None) -> str:
+    if ratio is None or math.isnan(ratio[0]):
+        return "— (the reference's mean curve never reaches its own final return)"
+
+    def one(x: float) -> str:
+        return "never" if x == math.inf else ("—" if math.isnan(x) else f"{x:.2f}")
+
+    value, (low, high) = ratio
+    return f"{one(value)} [{one(low)}, {one(high)}]"
+
+
+def _reference_md(
+    tasks: Sequence[TaskResult],
+    comparisons: Sequence[Comparison],
+    reference: str,
+    aggregates: Sequence[Aggregate],
+    level: str,
+) -> list[str]:
+    """The summary against the reference: per task and algorithm, then over tasks."""
+    lines = [
+        f"## Against {reference}",
+        "",
+        f"**Probes to {reference}'s final return**: the first probe count at which an "
+        f"algorithm's mean curve over seeds, averaged over the trailing {THRESHOLD_WINDOW:.0%} "
+        f"of the budget, reaches {reference}'s mean final return on the task, divided by the "
+        f"same count for {reference}'s own mean curve: below 1 is fewer probes, 0.5 half of "
+        f"them; 'never' is a mean curve that does not get there within the budget. Its "
+        f"{level} interval is a bootstrap over both algorithms' seeds "
+        "(`hapg.stats.probes_ratio_to_reference`).",
+        "",
+        f"| task | algorithm | seeds | probes to {reference}'s final return: ratio [{level} "
+        f"CI] | final return [{level} CI] | IQM of final return [{level} CI] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for t in tasks:
+        if t.reference is None:
+            continue
+        for a in t.algos.values():
+            n_stopped = sum(r.stopped is not None for r in a.runs)
+            seeds = f"{len(a.runs)}" + (f" ({n_stopped} stopped)" if n_stopped else "")
+            lines.append(
+                f"| {t.task} | {a.algo} | {seeds} | {_fmt_ratio(a.ratio_to_reference)} | "
+                f"{_fmt_ci(float(a.final.mean()), a.final_ci)} | "
+                f"{_fmt_ci(a.iqm_final, a.iqm_final_ci)} |"
+            )
+    lines += [
+        "",
+        f"**Over tasks** (rliable): each run's final return normalized as (final − R0) / "
+        f"(R_ref − R0), with R0 the task's initial return (the mean first logged return of "
+        f"its runs, the initial policies) and R_ref {reference}'s mean final return there, so "
+        f"that 0 is the initial policy and 1 {reference}'s final return. The IQM pools every "
+        "run of every task where both ran, with a stratified bootstrap interval; P(X > "
+        f"{reference}) is the probability of improvement. `profiles.png` plots each "
+        "algorithm's performance profile: the fraction of its runs whose normalized score "
+        "exceeds τ.",
+        "",
+        f"| algorithm | tasks | IQM of normalized final return [{level} CI] | P(X > "
+        f"{reference}) [{level} CI] |",
+        "|---|---|---|---|",
+    ]
+    improvement = {c.algo: c for c in comparisons if c.other == reference}
+    for g in aggregates:
+        c = improvement.get(g.algo)
+        poi = "—" if c is None else _fmt_ci(c.value, c.ci)
+        lines.append(f"| {g.algo} | {len(g.tasks)} | {_fmt_ci(g.iqm, g.ci)} | {poi} |")
+    lines.append("")
+    return lines
+
+
 def _colour(algo: str, algos: Sequence[str]) -> str:
     if algo in COLOURS:
         return COLOURS[algo]
@@ -569,6 +727,41 @@ def _draw_task(ax: Any, t: TaskResult, algos: Sequence[str], confidence: float) 
     ax.set_title(t.task)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small", title=f"mean, {100 * confidence:g}% CI", title_fontsize="small")
+
+
+def _profiles_figure(
+    tasks: Sequence[TaskResult],
+    aggregates: Sequence[Aggregate],
+    reference: str,
+    algos: Sequence[str],
+    confidence: float,
+    n_boot: int,
+    seed: int,
+) -> Any:
+    """rliable's performance profiles of the normalized final returns, with their bands."""
+    import matplotlib.pyplot as plt
+
+    by_task = {t.task: t for t in tasks}
+    scores = {g.algo: [_normalized(by_task[name], g.algo) for name in g.tasks] for g in aggregates}
+    pooled = np.concatenate([np.concatenate(s) for s in scores.values()])
+    taus = np.linspace(min(0.0, float(pooled.min())), max(1.25, float(pooled.max())), 101)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for i, (algo, task_scores) in enumerate(scores.items()):
+        fractions, (low, high) = stats.performance_profile(
+            task_scores, taus, confidence, n_boot, metric_rng(seed, "profile", algo, reference)
+        )
+        colour = _colour(algo, algos)
+        style = "-" if i < 10 else "--"
+        ax.plot(taus, fractions, color=colour, linestyle=style, linewidth=1.6, label=algo)
+        ax.fill_between(taus, low, high, color=colour, alpha=0.15, linewidth=0)
+    ax.axvline(1.0, color="black", linewidth=0.8)
+    ax.set_xlabel(f"normalized final return τ (0: initial policy, 1: {reference}'s final)")
+    ax.set_ylabel("fraction of runs above τ")
+    ax.set_title("performance profiles")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="x-small", ncol=2)
+    fig.tight_layout()
+    return fig
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -597,12 +790,14 @@ def write_report(
     n_boot: int = 2000,
     seed: int = 0,
     thresholds: Mapping[str, float] | None = None,
+    reference: str | None = None,
 ) -> list[Path]:
     """Write the study's figures and results.md into ``out_dir`` (default STUDY_DIR/report).
 
     Returns the paths written: each task's figure (and diagnostics figure, when logged), then
-    figure-all.png, then results.md. The output is a deterministic function of the runs and
-    the arguments. Raises ValueError naming the folder when it holds no runs or a run's
+    figure-all.png, then, with a ``reference`` algorithm, profiles.png (the performance
+    profiles against it), then results.md. The output is a deterministic function of the runs
+    and the arguments. Raises ValueError naming the folder when it holds no runs or a run's
     files are malformed.
     """
     import matplotlib
@@ -614,8 +809,11 @@ def write_report(
     root = Path(study_dir)
     runs = find_runs(root)
     tasks, comparisons = summarise(
-        runs, confidence=confidence, n_boot=n_boot, seed=seed, thresholds=thresholds
-    )
+        runs, confidence=confidence, n_boot=n_boot, seed=seed, thresholds=thresholds,
+        reference=reference,
+    )  # fmt: skip
+    aggregates = [] if reference is None else aggregate(tasks, reference, confidence=confidence,
+                                                        n_boot=n_boot, seed=seed)  # fmt: skip
     out = root / "report" if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     algos = sorted({run.algo for run in runs}, key=_algo_order)
@@ -655,9 +853,15 @@ def write_report(
     path = out / "figure-all.png"
     _save(fig, path)
     written.append(path)
+    if aggregates:
+        assert reference is not None
+        path = out / "profiles.png"
+        _save(_profiles_figure(tasks, aggregates, reference, algos, confidence, n_boot, seed), path)
+        written.append(path)
     path = out / "results.md"
     tmp = path.with_name("results.tmp.md")
-    tmp.write_text(_results_md(root, tasks, comparisons, confidence, n_boot, seed))
+    text = _results_md(root, tasks, comparisons, confidence, n_boot, seed, reference, aggregates)
+    tmp.write_text(text)
     tmp.replace(path)
     written.append(path)
     return written

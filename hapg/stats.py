@@ -39,8 +39,10 @@ __all__ = [
     "common_grid",
     "final_return",
     "iqm",
+    "performance_profile",
     "probability_of_improvement",
     "probability_of_improvement_ci",
+    "probes_ratio_to_reference",
     "probes_to_threshold",
     "stratified_bootstrap_ci",
 ]
@@ -379,3 +381,101 @@ def final_return(probes: npt.ArrayLike, values: npt.ArrayLike, fraction: float =
     p, v = _curve(probes, values)
     last = p[-1]
     return float(v[p >= last - fraction * last].mean())
+
+
+def _first_reach(
+    grid: FloatArray, curves: FloatArray, thresholds: FloatArray, k: int
+) -> FloatArray:
+    """Per row of ``curves`` (rows, grid points): the first grid point at which the mean of
+    the trailing ``k`` points (fewer at the start) reaches that row's threshold, +∞ if none."""
+    sums = np.concatenate([np.zeros((curves.shape[0], 1)), np.cumsum(curves, axis=1)], axis=1)
+    counts = np.minimum(np.arange(1, grid.size + 1), k)
+    end = np.arange(1, grid.size + 1)
+    smoothed = (sums[:, end] - sums[:, end - counts]) / counts
+    reached = smoothed >= thresholds[:, None]
+    first = np.argmax(reached, axis=1)
+    return np.where(reached.any(axis=1), grid[first], np.inf)
+
+
+def probes_ratio_to_reference(
+    grid: npt.ArrayLike,
+    curves: npt.ArrayLike,
+    reference_curves: npt.ArrayLike,
+    reference_finals: npt.ArrayLike,
+    window: float = 0.0,
+    confidence: float = 0.9,
+    n_boot: int = 2000,
+    rng: np.random.Generator | int = 0,
+) -> tuple[float, tuple[float, float]]:
+    """Probes an algorithm needs to reach the reference's final return, over the reference's own.
+
+    The target is the mean of ``reference_finals`` (each reference run's final return). Each
+    algorithm's probes to it is the first point of ``grid`` at which its mean curve over runs
+    (``curves``: runs × grid points, on ``grid``), averaged over the trailing ``window``
+    probes, reaches the target; +∞ if it never does within the grid. The ratio is the
+    algorithm's over the reference's: 0.5 is half the reference's probes. A mean curve rather
+    than each run's: a single run's return rarely stays above a mean it is part of, while the
+    mean curve is the paper's own figure.
+
+    The interval is a percentile bootstrap: each of ``n_boot`` resamples draws the
+    algorithm's runs and the reference's runs with replacement, independently, and recomputes
+    the target, both probe counts and the ratio. Resamples in which the reference's own curve
+    never reaches its target are left out (the ratio has no value there); the percentiles are
+    of the empirical distribution without interpolation, so a resample where the algorithm
+    never reaches the target counts as +∞. Returns (ratio, (low, high)); the ratio is NaN when
+    the reference's mean curve never reaches its own final return.
+    """
+    _check_confidence(confidence)
+    _check_n_boot(n_boot)
+    g = np.asarray(grid, dtype=np.float64)
+    x = np.asarray(curves, dtype=np.float64)
+    r = np.asarray(reference_curves, dtype=np.float64)
+    finals = np.asarray(reference_finals, dtype=np.float64)
+    if g.ndim != 1 or g.size < 2 or x.ndim != 2 or r.ndim != 2:
+        raise ValueError("grid: expected 1-D; curves and reference_curves: runs × grid points")
+    if x.shape[1] != g.size or r.shape[1] != g.size or finals.shape != (r.shape[0],):
+        raise ValueError(
+            f"shapes: grid {g.shape}, curves {x.shape}, reference_curves {r.shape}, "
+            f"reference_finals {finals.shape} do not match"
+        )
+    k = max(1, int(np.rint(window / (g[1] - g[0])))) if window > 0 else 1
+    target = np.array([finals.mean()])
+    mine = _first_reach(g, x.mean(axis=0, keepdims=True), target, k)[0]
+    theirs = _first_reach(g, r.mean(axis=0, keepdims=True), target, k)[0]
+    ratio = float(mine / theirs) if np.isfinite(theirs) else float("nan")
+    generator = _as_rng(rng)
+    xi = generator.integers(0, x.shape[0], size=(n_boot, x.shape[0]))
+    ri = generator.integers(0, r.shape[0], size=(n_boot, r.shape[0]))
+    targets = finals[ri].mean(axis=1)
+    mine_b = _first_reach(g, x[xi].mean(axis=1), targets, k)
+    theirs_b = _first_reach(g, r[ri].mean(axis=1), targets, k)
+    valid = np.isfinite(theirs_b)
+    if not valid.any():
+        return ratio, (float("nan"), float("nan"))
+    ratios = mine_b[valid] / theirs_b[valid]
+    alpha = 1.0 - confidence
+    low, high = np.quantile(ratios, [alpha / 2.0, 1.0 - alpha / 2.0], method="inverted_cdf")
+    return ratio, (float(low), float(high))
+
+
+def performance_profile(
+    scores_by_task: Sequence[npt.ArrayLike],
+    taus: npt.ArrayLike,
+    confidence: float = 0.9,
+    n_boot: int = 2000,
+    rng: np.random.Generator | int = 0,
+) -> tuple[FloatArray, tuple[FloatArray, FloatArray]]:
+    """rliable's performance profile: the fraction of runs, pooled over tasks, whose score
+    exceeds each τ of ``taus``, with its stratified bootstrap band.
+
+    ``scores_by_task`` holds one 1-D array of (normalized) run scores per task; each task
+    weighs by its number of runs. Returns (fractions, (low, high)), each of ``len(taus)``.
+    """
+    t = np.asarray(taus, dtype=np.float64)
+    tasks = [np.asarray(s, dtype=np.float64) for s in scores_by_task]
+    if not tasks or any(s.ndim != 1 or s.size == 0 for s in tasks):
+        raise ValueError("scores_by_task: expected at least one task of at least one score")
+    above = [(s[:, None] > t[None, :]).astype(np.float64) for s in tasks]
+    fractions = np.concatenate(above, axis=0).mean(axis=0)
+    low, high = stratified_bootstrap_ci(above, np.mean, confidence, n_boot, rng)
+    return fractions, (np.asarray(low), np.asarray(high))

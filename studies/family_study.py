@@ -224,10 +224,14 @@ def evaluation_configurations(stage: Stage) -> list[Configuration]:
             fixed = [paper_configuration("hapg")]
         elif stage.task != "Swimmer-v5":  # the Humanoids
             fixed = []
-    out: list[Configuration] = []
-    for c in [*chosen, *(f for f in fixed if f is not None)]:
-        if all(c.label != o.label for o in out):
-            out.append(c)
+    # A pick runs under its method's plain name; the paper presets beside it keep
+    # "algo@paper", unless the pick is that preset (then its runs are the pick's).
+    out = [replace(c, label=c.algo) for c in chosen]
+    for f in fixed:
+        if f is not None and all(
+            (f.algo, f.preset, f.overrides) != (o.algo, o.preset, o.overrides) for o in out
+        ):
+            out.append(f)
     return out
 
 
@@ -311,15 +315,12 @@ def ranking(stage_names: Iterable[str]) -> list[str]:
                 f"{name} is not complete: run `python studies/family_study.py run {name}`"
             )
         summaries = _summaries(name)
-        picks = picks_of("tune-cartpole" if stage.task == "CartPole" else "tune-reacher")
-        picked = {f"{algo}@{pick}": algo for algo, pick in picks.items()}
         r0 = float(np.mean([s["curve"]["returns"][0] for s in summaries]))
-        ref_label = f"reinforce@{picks['reinforce']}"
-        r_ref = float(np.mean([s["final_return"] for s in summaries if s["method"] == ref_label]))
+        r_ref = float(np.mean([s["final_return"] for s in summaries if s["method"] == "reinforce"]))
         aucs: dict[str, list[float]] = {}
         for s in summaries:
-            if s["method"] in picked:
-                aucs.setdefault(picked[s["method"]], []).append(_auc(s))
+            if s["method"] in METHODS:  # a pick (the paper presets are "algo@paper")
+                aucs.setdefault(s["method"], []).append(_auc(s))
         for algo, values in aucs.items():
             per_task.setdefault(algo, {})[name] = (float(np.mean(values)) - r0) / (r_ref - r0)
     means = {
@@ -462,7 +463,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from hapg.cli import main as hapg_main
 
-    return hapg_main(["plot", str(SUMMARIES / "evaluate"), "--out", str(args.out)])
+    return hapg_main(
+        ["plot", str(SUMMARIES / "evaluate"), "--out", str(args.out), "--reference", "reinforce"]
+    )
 
 
 if __name__ == "__main__":

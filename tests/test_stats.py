@@ -23,7 +23,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hapg import report, stats
-from hapg.report import find_runs, metric_rng, write_report
+from hapg.report import aggregate, find_runs, metric_rng, summarise, write_report
 
 EPS = float(np.finfo(np.float64).eps)
 ETA = float(np.finfo(np.float64).smallest_subnormal)
@@ -561,3 +561,74 @@ def test_linked_run_folders_are_found_once(tmp_path):
     (study / "again").symlink_to(real)
     (study / "loop").symlink_to(study)
     assert len(_run_sources(study)) == 1
+
+
+# --- against a reference -----------------------------------------------------------------------
+
+
+def test_probes_ratio_by_hand():
+    """A reference that rises linearly to 100 over the grid, an algorithm twice as fast: it
+    reaches the reference's final return (100) at half the probes. Identical runs leave the
+    bootstrap nothing to vary, so the interval is the point."""
+    grid = np.linspace(0.0, 100.0, 101)
+    reference = np.tile(grid, (4, 1))
+    faster = np.tile(np.minimum(2 * grid, 100.0), (3, 1))
+    finals = np.full(4, 100.0)
+    ratio, (low, high) = stats.probes_ratio_to_reference(grid, faster, reference, finals)
+    assert (ratio, low, high) == (0.5, 0.5, 0.5)
+    never = np.tile(grid / 2, (3, 1))
+    ratio, (low, high) = stats.probes_ratio_to_reference(grid, never, reference, finals)
+    assert ratio == low == high == math.inf
+    # A trailing window of 10 probes is 10 grid points: the reference's mean over its last 10
+    # is 95.5 at the end, below its own final return of 100, so the ratio has no value.
+    ratio, _ = stats.probes_ratio_to_reference(grid, faster, reference, finals, window=10.0)
+    assert math.isnan(ratio)
+
+
+def test_probes_ratio_interval_holds_the_point_and_is_reproducible():
+    rng = np.random.default_rng(0)
+    grid = np.linspace(1.0, 100.0, 100)
+    ramp = 100 * (1 - np.exp(-grid / 20))
+    reference = ramp + rng.normal(0, 5, size=(10, 100))
+    other = 100 * (1 - np.exp(-grid / 8)) + rng.normal(0, 5, size=(10, 100))
+    finals = reference[:, -10:].mean(axis=1)
+    first = stats.probes_ratio_to_reference(grid, other, reference, finals, 2.0, rng=7)
+    ratio, (low, high) = first
+    assert low <= ratio <= high < 1.0
+    assert stats.probes_ratio_to_reference(grid, other, reference, finals, 2.0, rng=7) == first
+    with pytest.raises(ValueError, match="do not match"):
+        stats.probes_ratio_to_reference(grid, other[:, :5], reference, finals)
+
+
+def test_performance_profile_by_hand():
+    fractions, (low, high) = stats.performance_profile([[0.0, 1.0], [2.0]], [0.5, 1.5, 3.0])
+    np.testing.assert_allclose(fractions, [2 / 3, 1 / 3, 0.0])
+    assert np.all(low <= fractions) and np.all(fractions <= high)
+    assert low[-1] == high[-1] == 0.0
+
+
+def test_report_against_a_reference(study, tmp_path):
+    out = tmp_path / "out"
+    paths = write_report(study, out, seed=3, n_boot=300, reference="reinforce")
+    assert {p.name for p in paths} >= {"profiles.png", "results.md"}
+    text = (out / "results.md").read_text()
+    assert "## Against reinforce" in text
+    runs = find_runs(study)
+    tasks, comparisons = summarise(runs, seed=3, n_boot=300, reference="reinforce")
+    # Only comparisons with the reference, with it second.
+    assert {(c.algo, c.other) for c in comparisons} == {("hapg", "reinforce")}
+    for t in tasks:
+        ref = t.algos["reinforce"]
+        assert ref.ratio_to_reference is not None
+        # The reference against itself reaches its own final return at its own probe count.
+        assert ref.ratio_to_reference[0] in (1.0,) or math.isnan(ref.ratio_to_reference[0])
+        for a in t.algos.values():
+            assert a.normalized is not None
+            expected = (a.final - t.initial_return) / (ref.final.mean() - t.initial_return)
+            np.testing.assert_allclose(a.normalized, expected)
+    [hapg_row] = [g for g in aggregate(tasks, "reinforce", seed=3, n_boot=300) if g.algo == "hapg"]
+    pooled = np.concatenate([t.algos["hapg"].normalized for t in tasks])
+    assert hapg_row.iqm == pytest.approx(stats.iqm(pooled))
+    assert hapg_row.ci[0] <= hapg_row.iqm <= hapg_row.ci[1]
+    with pytest.raises(ValueError, match="no run is 'ppo'"):
+        summarise(runs, reference="ppo")
