@@ -1,0 +1,97 @@
+"""The family study's protocol in code (studies/family_study.py): the grid and the pick rule."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import family_study as fs
+
+from hapg.summaries import FORMAT, summary_path
+
+
+def test_every_method_gets_the_same_grid():
+    configs = fs.stage_configurations(fs.STAGES["tune-cartpole"])
+    labels = [c.label for c in configs]
+    assert len(labels) == len(set(labels))
+    for algo in fs.METHODS:
+        mine = [c for c in configs if c.algo == algo]
+        grid = [c for c in mine if c.preset == "default"]
+        paper = [c for c in mine if c.preset == "paper"]
+        assert len(grid) == 16
+        assert len(paper) == (0 if algo in ("srvrpg", "stormpg", "harpg", "nharpg") else 1)
+        key = "mbpg_k" if algo in ("ismbpg", "hambpg") else "lr"
+        steps = sorted({c.settings()[key] for c in grid})
+        assert len(steps) == 4 and steps[-1] / steps[0] == pytest.approx(30.0)
+        assert {c.settings()["psi"] for c in grid} == {"from_start", "reward_to_go"}
+
+
+def test_every_configuration_is_a_valid_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(fs, "RUNS", tmp_path)
+    jobs = fs.stage_jobs(fs.STAGES["tune-cartpole"])  # plan_study checks every setting
+    assert len(jobs) == 2 * len(fs.stage_configurations(fs.STAGES["tune-cartpole"]))
+    assert {job.config.seed for job in jobs} == set(fs.TUNING_SEEDS)
+    assert all(job.config.total_steps == 500_000 and job.config.workers == 0 for job in jobs)
+    doubled = [job for job in jobs if job.method == "svrpg@fs-b2-x1"]
+    single = [job for job in jobs if job.method == "svrpg@fs-b1-x1"]
+    assert doubled[0].config.m == 2 * single[0].config.m
+    assert doubled[0].config.m0 == 2 * single[0].config.m0
+
+
+def fake_summary(folder: Path, label: str, algo: str, seed: int, auc: float, stopped=None):
+    budget = 500_000
+    summary = {
+        "format": FORMAT, "run": "x", "method": label, "env": "hapg/ContinuousCartPole-v0",
+        "algo": algo, "seed": seed, "budget": budget, "num_timesteps": budget,
+        "stopped": stopped, "final_return": auc, "wall_seconds": 1.0, "env_seconds": 0.5,
+        "curve": {"probes": [2500.0] + [budget * k / 200 for k in range(1, 201)],
+                  "returns": [0.0] + [auc] * 200},
+        "config": {}, "git_commit": None,
+    }  # fmt: skip
+    path = summary_path(folder, summary)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary))
+
+
+def test_the_pick_rule(tmp_path, monkeypatch):
+    monkeypatch.setattr(fs, "SUMMARIES", tmp_path)
+    stage = fs.STAGES["tune-cartpole"]
+    folder = tmp_path / "tune" / "tune-cartpole"
+    with pytest.raises(SystemExit, match="not complete"):
+        fs.picks_of("tune-cartpole")
+    for c in fs.stage_configurations(stage):
+        suffix = c.label.split("@")[1]
+        x = 1.0 if suffix == "paper" else fs._multiplier_of(suffix)
+        for seed in stage.seeds:
+            # Scores rise with the step size; the largest step of svrpg's fs-b1 has the best
+            # mean but one stopped run, so the next best clean one is picked; hapg's two
+            # best are tied, and the smaller step wins.
+            auc = 100 * x
+            stopped = None
+            if c.label == "svrpg@fs-b1-x3" and seed == 100:
+                auc, stopped = 1e6, "iteration 3: log-weight past 50"
+            if c.algo == "hapg" and suffix in ("rtg-b2-x1", "rtg-b2-x3"):
+                auc = 1e5
+            fake_summary(folder, c.label, c.algo, seed, auc, stopped)
+    picks = fs.picks_of("tune-cartpole")
+    assert picks["svrpg"] != "fs-b1-x3" and picks["svrpg"].endswith("-x3")
+    assert picks["hapg"] == "rtg-b2-x1"
+    assert fs._multiplier_of(picks["reinforce"]) == 3.0
+    # Reacher is then tuned over Ψ × step sizes at each method's picked second axis.
+    reacher = fs.stage_configurations(fs.STAGES["tune-reacher"])
+    hapg = [c.label for c in reacher if c.algo == "hapg" and c.preset == "default"]
+    assert len(hapg) == 8 and all("-b2-" in label for label in hapg)
+
+
+def test_a_pick_carried_to_another_task_keeps_its_multiple_of_that_tasks_step():
+    from hapg.presets import make_config
+
+    carried = fs._carried("svrpg", "Walker2d-v5", "rtg-b1-x0.3")
+    default = make_config("Walker2d-v5", "svrpg", preset="default")
+    assert carried.settings()["lr"] == pytest.approx(0.3 * default.lr)
+    assert carried.settings()["psi"] == "reward_to_go"
+    assert fs._carried("hapg", "Walker2d-v5", "paper").preset == "paper"
