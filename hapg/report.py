@@ -705,28 +705,44 @@ def _reference_md(
     return lines
 
 
-def _colour(algo: str, algos: Sequence[str]) -> str:
-    if algo in COLOURS:
-        return COLOURS[algo]
-    others = [a for a in algos if a not in COLOURS]
-    return f"C{(2 + others.index(algo)) % 10}"
+OTHER_COLOURS = (
+    "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive",
+    "tab:cyan", "gold", "black",
+)  # fmt: skip
+"""Colours of the other methods, in order of appearance; none is hapg's or REINFORCE's."""
+
+
+def _style(algo: str, algos: Sequence[str]) -> tuple[str, str]:
+    """(colour, line style) of a line: one colour per method, so that a study's variants of
+    one method (``hapg@paper`` beside ``hapg``) share it, dashed; solid for the plain name."""
+    base = algo.split("@", 1)[0]
+    linestyle = "-" if base == algo else "--"
+    if base in COLOURS:
+        return COLOURS[base], linestyle
+    bases = list(
+        dict.fromkeys(a.split("@", 1)[0] for a in algos if a.split("@", 1)[0] not in COLOURS)
+    )
+    return OTHER_COLOURS[bases.index(base) % len(OTHER_COLOURS)], linestyle
 
 
 def _draw_task(ax: Any, t: TaskResult, algos: Sequence[str], confidence: float) -> None:
     from matplotlib.ticker import EngFormatter
 
     for a in t.algos.values():
-        colour = _colour(a.algo, algos)
+        colour, linestyle = _style(a.algo, algos)
         n = len(a.runs)
         label = f"{a.algo} ({n} seed{'s' if n != 1 else ''})"
-        ax.plot(t.grid, a.curves.mean(axis=0), color=colour, linewidth=1.8, label=label)
-        ax.fill_between(t.grid, a.band[0], a.band[1], color=colour, alpha=0.25, linewidth=0)
+        ax.plot(t.grid, a.curves.mean(axis=0), color=colour, linestyle=linestyle, linewidth=1.8,
+                label=label)  # fmt: skip
+        alpha = 0.25 if len(t.algos) <= 4 else 0.1  # many bands: keep the lines readable
+        ax.fill_between(t.grid, a.band[0], a.band[1], color=colour, alpha=alpha, linewidth=0)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1M: no overlapping labels
     ax.set_xlabel("system probes")
     ax.set_ylabel("mean episode return")
     ax.set_title(t.task)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small", title=f"mean, {100 * confidence:g}% CI", title_fontsize="small")
+    size = "small" if len(t.algos) <= 4 else "xx-small"
+    ax.legend(fontsize=size, title=f"mean, {100 * confidence:g}% CI", title_fontsize=size)
 
 
 def _profiles_figure(
@@ -745,13 +761,12 @@ def _profiles_figure(
     scores = {g.algo: [_normalized(by_task[name], g.algo) for name in g.tasks] for g in aggregates}
     pooled = np.concatenate([np.concatenate(s) for s in scores.values()])
     taus = np.linspace(min(0.0, float(pooled.min())), max(1.25, float(pooled.max())), 101)
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    for i, (algo, task_scores) in enumerate(scores.items()):
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    for algo, task_scores in scores.items():
         fractions, (low, high) = stats.performance_profile(
             task_scores, taus, confidence, n_boot, metric_rng(seed, "profile", algo, reference)
         )
-        colour = _colour(algo, algos)
-        style = "-" if i < 10 else "--"
+        colour, style = _style(algo, algos)
         ax.plot(taus, fractions, color=colour, linestyle=style, linewidth=1.6, label=algo)
         ax.fill_between(taus, low, high, color=colour, alpha=0.15, linewidth=0)
     ax.axvline(1.0, color="black", linewidth=0.8)
@@ -759,7 +774,7 @@ def _profiles_figure(
     ax.set_ylabel("fraction of runs above τ")
     ax.set_title("performance profiles")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="x-small", ncol=2)
+    ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     return fig
 
