@@ -246,9 +246,19 @@ def _summaries(stage_name: str) -> list[dict[str, Any]]:
 
 
 def _auc(summary: dict[str, Any]) -> float:
-    """The mean of the run's curve over its budget (the summary's evenly spaced grid points
-    after its first logged one): the area under the curve divided by the budget."""
-    return float(np.mean(summary["curve"]["returns"][1:]))
+    """The mean of the run's curve at the 200 evenly spaced probe counts up to its budget: the
+    area under the curve divided by the budget.
+
+    A summary's curve starts at the run's first logged point, so a method with a large first
+    batch has no value at the grid points before it. There its policy is the initial one,
+    whose return is the first logged one, and that is the value counted: leaving those points
+    out would credit a method for the probes it spent before its first step.
+    """
+    from hapg.summaries import CURVE_POINTS
+
+    returns = summary["curve"]["returns"]
+    missing = CURVE_POINTS - (len(returns) - 1)
+    return float(np.mean(np.concatenate([np.full(missing, returns[0]), returns[1:]])))
 
 
 def _stage_complete(stage: Stage) -> bool:

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
@@ -95,3 +96,15 @@ def test_a_pick_carried_to_another_task_keeps_its_multiple_of_that_tasks_step():
     assert carried.settings()["lr"] == pytest.approx(0.3 * default.lr)
     assert carried.settings()["psi"] == "reward_to_go"
     assert fs._carried("hapg", "Walker2d-v5", "paper").preset == "paper"
+
+
+def test_the_score_counts_the_initial_return_before_a_runs_first_step():
+    """A run whose first logged point is at 10 % of the budget: its score counts the first
+    logged return (the initial policy's) at the 19 grid points before it."""
+    budget = 1000
+    grid = [budget * k / 200 for k in range(1, 201)]
+    late = [p for p in grid if p >= 100]
+    summary = {"curve": {"probes": np.array([100.0, *late]),
+                         "returns": np.array([-50.0, *[10.0] * len(late)])}}  # fmt: skip
+    assert len(late) == 181  # 100 is itself a grid point: 19 points before it
+    assert fs._auc(summary) == pytest.approx((19 * -50.0 + 181 * 10.0) / 200)
