@@ -32,7 +32,7 @@ from typing import Any
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
 from hapg.config import RunConfig
 from hapg.presets import make_config, settings_for, task_name
-from hapg.summaries import STOPPED_NAME, write_summary
+from hapg.summaries import STOPPED_NAME, summary_path, write_summary
 
 BACKENDS = ("local", "ray")
 
@@ -196,11 +196,20 @@ def _run_job(job: Job) -> JobResult:
             algo = ALGORITHMS[job.config.algo].from_config(job.config, job.run_dir, verbose=0)
         algo.learn(job.config.total_steps)
     except hapg.TrainingError as e:
-        assert algo is not None
         error = f"{e}".strip()
-        tmp = stopped.with_name(stopped.name + ".tmp")
-        tmp.write_text(json.dumps({"error": error, "num_timesteps": algo.num_timesteps}) + "\n")
-        tmp.replace(stopped)
+        if algo is None:  # cannot happen (learn raises it), but never a bare traceback
+            return JobResult(
+                job.label, "failed", seconds=time.perf_counter() - started, error=error
+            )
+        try:
+            tmp = stopped.with_name(stopped.name + ".tmp")
+            tmp.write_text(json.dumps({"error": error, "num_timesteps": algo.num_timesteps}) + "\n")
+            tmp.replace(stopped)
+        except OSError as write_error:
+            return JobResult(
+                job.label, "failed", seconds=time.perf_counter() - started,
+                error=f"{error}; and {stopped} could not be written ({write_error})",
+            )  # fmt: skip
         return JobResult(
             job.label, "stopped", algo.num_timesteps, time.perf_counter() - started,
             algo.last_log.get("rollout/ep_rew_mean"), error,
@@ -244,6 +253,8 @@ def run_study(
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs: expected 1 or more, got {jobs}")
+    if summaries is not None:
+        _check_summaries(study, Path(summaries))
     study.out.mkdir(parents=True, exist_ok=True)
     _record_jobs(study)
     callback = on_result or (lambda result: None)
@@ -253,8 +264,8 @@ def run_study(
         if summaries is not None and result.status in ("done", "skipped", "stopped"):
             job = by_folder[result.run_dir]
             try:
-                write_summary(job.run_dir, summaries, job.method)
-            except ValueError as e:  # a run that stopped before it logged anything
+                write_summary(job.run_dir, summaries, job.method, job.config.total_steps)
+            except (ValueError, OSError) as e:
                 result = replace(result, status="failed", error=f"no summary: {e}")
         callback(result)
         return result
@@ -267,6 +278,28 @@ def run_study(
     return sorted(results, key=lambda r: order[r.run_dir])
 
 
+def _check_summaries(study: Study, summaries: Path) -> None:
+    """Refuse a summaries folder that the study's report would read twice, or in which two of
+    its jobs would write one file."""
+    out = study.out.resolve()
+    where = summaries.resolve()
+    if where == out or out in where.parents:
+        raise ValueError(
+            f"summaries: {summaries} is inside the study folder {study.out}, where hapg plot "
+            "would find each run twice (its folder and its summary); put them elsewhere"
+        )
+    seen: dict[Path, Job] = {}
+    for job in study.jobs:
+        key = {"env": job.config.env, "method": job.method or job.config.method}
+        path = summary_path(summaries, {**key, "seed": job.config.seed})
+        if path in seen:
+            raise ValueError(
+                f"summaries: {seen[path].run_dir} and {job.run_dir} would both be {path.name}; "
+                "give each configuration its own method name"
+            )
+        seen[path] = job
+
+
 def _record_jobs(study: Study) -> None:
     """Add the study's jobs to DIR/study.json, which lists every job ever run into DIR (two
     studies can share a folder, e.g. HAPG with and without an option)."""
@@ -277,11 +310,19 @@ def _record_jobs(study: Study) -> None:
             jobs = {job["run_dir"]: job["config"] for job in json.loads(path.read_text())["jobs"]}
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{path}: not a study record ({e})") from None
-    jobs |= {job.run_dir.name: job.config.to_dict() for job in study.jobs}
+    # Keyed by the folder within the study: a study may file configurations in subfolders.
+    jobs |= {_relative(job.run_dir, study.out): job.config.to_dict() for job in study.jobs}
     records = [{"run_dir": name, "config": config} for name, config in sorted(jobs.items())]
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps({"jobs": records}, indent=2) + "\n")
     tmp.replace(path)
+
+
+def _relative(run_dir: Path, out: Path) -> str:
+    try:
+        return str(run_dir.relative_to(out))
+    except ValueError:
+        return str(run_dir)
 
 
 def _run_local(

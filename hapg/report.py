@@ -44,10 +44,14 @@ How the numbers are made (the statistics are in :mod:`hapg.stats`):
   quantity), so adding a task or an algorithm leaves the other intervals unchanged.
 - **Aggregate over tasks**: rliable's probability of improvement P(X > Y) of each pair of
   algorithms, averaged over the tasks where both ran, with a stratified bootstrap interval.
-  It compares runs only within a task. An IQM over tasks of normalised returns is not given:
-  it needs reference scores per task (rliable uses random and human scores on Atari), and the
-  paper gives none; normalising by the study's own best or initial returns would make each
-  task's scale depend on the algorithms in the study and on their luck.
+  It compares runs only within a task. An IQM over tasks of normalised returns needs
+  reference scores per task (rliable uses random and human scores on Atari), and the paper
+  gives none; normalising by the study's own best returns would make each task's scale
+  depend on the algorithms in the study and on their luck. So it is given only against a
+  named ``reference`` algorithm (``hapg plot --reference NAME``): 0 is the task's initial
+  return and 1 the reference's final return, and with it come, per task, the probes each
+  algorithm needs to reach the reference's final return as a ratio to the reference's own,
+  and performance profiles.
 """
 
 from __future__ import annotations
@@ -111,7 +115,10 @@ class Run:
     cosine: tuple[FloatArray, FloatArray] | None
     """(probes, cosine) of the rows that log ``diagnostics/cosine``, or None."""
     stopped: str | None = None
-    """The error that stopped the run before its budget (from a summary), or None."""
+    """The error that stopped the run before its budget, or None."""
+    final: float | None = None
+    """A summary's final return (:mod:`hapg.summaries`), counted when the task's budget is the
+    summary's own; None for a run folder, whose final return the report computes."""
 
     @property
     def task(self) -> str:
@@ -266,14 +273,29 @@ def _read_run(folder: Path) -> Run:
         cos_probes, cos_values = _pairs(rows, PROBES, COSINE, progress_path)
         if cos_probes.size:
             cosine = (cos_probes, cos_values)
-    return Run(folder, env, algo, seed, probes, returns, cosine)
+    stopped = None
+    stopped_path = folder / summaries.STOPPED_NAME
+    if stopped_path.exists():
+        # A run that stopped on an error keeps its last return to its budget, as in summaries.
+        try:
+            stopped = str(json.loads(stopped_path.read_text())["error"])
+            budget = float(config["total_steps"])
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{stopped_path}: not a stop record ({error})") from None
+        if probes[-1] < budget:
+            probes, returns = np.append(probes, budget), np.append(returns, returns[-1])
+    return Run(folder, env, algo, seed, probes, returns, cosine, stopped)
 
 
-def _read_summary(path: Path) -> Run:
+def _read_summary(path: Path) -> Run | None:
+    """The run of a summary; None for a run that stopped before it logged any return."""
     s = summaries.read_summary(path)
     curve = s["curve"]
+    if curve["probes"].size == 0:
+        return None
+    final = s.get("final_return")
     return Run(path, s["env"], s["method"], s["seed"], curve["probes"], curve["returns"], None,
-               s.get("stopped"))  # fmt: skip
+               s.get("stopped"), None if final is None else float(final))  # fmt: skip
 
 
 def _run_sources(root: Path) -> list[Path]:
@@ -310,7 +332,10 @@ def find_runs(study_dir: str | Path) -> list[Run]:
             f"{root}: no run folders (with config.json and progress.csv) or run summaries "
             f"(*{summaries.SUMMARY_SUFFIX}) in it"
         )
-    runs = [_read_summary(p) if p.is_file() else _read_run(p) for p in sources]
+    read = [_read_summary(p) if p.is_file() else _read_run(p) for p in sources]
+    runs = [run for run in read if run is not None]
+    if not runs:
+        raise ValueError(f"{root}: every run in it stopped before it logged a return")
     seen: dict[tuple[str, str, int], Path] = {}
     for run in runs:
         key = (run.task, run.algo, run.seed)
@@ -337,6 +362,14 @@ def _truncated(run: Run, end: float) -> tuple[FloatArray, FloatArray]:
     return run.probes[keep], run.returns[keep]
 
 
+def _final(run: Run, end: float) -> float:
+    """A run's final return at the task's budget ``end``: its summary's, when the summary was
+    made at that budget (its curve ends there), else from its curve cut at ``end``."""
+    if run.final is not None and run.probes[-1] == end:
+        return run.final
+    return stats.final_return(*_truncated(run, end), FINAL_FRACTION)
+
+
 def _summarise_task(
     task: str,
     runs: list[Run],
@@ -356,10 +389,7 @@ def _summarise_task(
     by_algo: dict[str, list[Run]] = {}
     for run in sorted(runs, key=lambda run: (_algo_order(run.algo), run.seed)):
         by_algo.setdefault(run.algo, []).append(run)
-    finals = {
-        algo: np.array([stats.final_return(*_truncated(r, end), FINAL_FRACTION) for r in rs])
-        for algo, rs in by_algo.items()
-    }
+    finals = {algo: np.array([_final(r, end) for r in rs]) for algo, rs in by_algo.items()}
     initial = float(np.mean([run.returns[0] for run in runs]))
     envs = tuple(sorted({run.env for run in runs}))
     given = thresholds.get(task, next((thresholds[e] for e in envs if e in thresholds), None))
@@ -619,8 +649,14 @@ def _results_md(
             "Probability of improvement (rliable): the chance that a random run of the first "
             "algorithm ends with a higher final return than a random run of the second on the "
             "same task (ties count half), averaged over the tasks where both ran. 0.5 is no "
-            "difference. An IQM of normalised returns over tasks is not given: the paper has "
-            "no reference scores to normalise each task's returns by.",
+            "difference."
+            + (
+                ""
+                if reference is not None
+                else " An IQM of normalised returns over tasks is given only against a "
+                "reference (hapg plot --reference): the paper has no reference scores to "
+                "normalise each task's returns by."
+            ),
             "",
             f"| comparison | tasks | P(X > Y) [{level} CI] |",
             "|---|---|---|",

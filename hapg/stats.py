@@ -438,7 +438,9 @@ def probes_ratio_to_reference(
             f"shapes: grid {g.shape}, curves {x.shape}, reference_curves {r.shape}, "
             f"reference_finals {finals.shape} do not match"
         )
-    k = max(1, int(np.rint(window / (g[1] - g[0])))) if window > 0 else 1
+    # The grid points within the trailing window, both ends included, as probes_to_threshold
+    # counts its logged points (the 1e-9 keeps a window of exactly k spacings at k + 1 points).
+    k = int(np.floor(window / (g[1] - g[0]) + 1e-9)) + 1 if window > 0 else 1
     target = np.array([finals.mean()])
     mine = _first_reach(g, x.mean(axis=0, keepdims=True), target, k)[0]
     theirs = _first_reach(g, r.mean(axis=0, keepdims=True), target, k)[0]

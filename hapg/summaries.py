@@ -15,12 +15,15 @@ small JSON file per run (about 3 KB) that keeps what a report needs:
   policy's return), then the last value logged at or before each of :data:`CURVE_POINTS`
   evenly spaced probe counts up to the budget (``config.total_steps``), the convention of
   :func:`hapg.stats.align`;
-- ``final_return`` (the mean of the returns logged in the last 10 % of the probes, from every
-  logged row), ``num_timesteps``, ``wall_seconds`` and ``env_seconds``;
+- ``final_return`` (the mean of the returns logged in the last 10 % of the budget, from every
+  logged row up to it: :func:`hapg.stats.final_return`), ``num_timesteps``, ``wall_seconds``
+  and ``env_seconds``;
 - ``stopped``: None, or the message of the error that stopped the run before its budget (a
   :class:`hapg.TrainingError`, such as an importance log-weight past ``max_log_weight``). A
   stopped run's curve carries its last logged return to the budget, so that it still counts
-  at every probe count; the report says how many runs stopped.
+  at every probe count, and its final return counts that carried return; the report says how
+  many runs stopped. A run that stopped before it logged any return has an empty curve and
+  no final return: reports leave it out, and its seed is missing from its method's list.
 
 The report reads a summary exactly as it reads a run folder whose progress.csv had only the
 curve's rows, so a report rebuilt from summaries is a deterministic function of them.
@@ -93,31 +96,36 @@ def _column(rows: list[dict[str, str]], name: str, path: Path) -> list[float]:
     return values
 
 
-def summarize_run(run_dir: str | Path, method: str | None = None) -> dict[str, Any]:
+def summarize_run(
+    run_dir: str | Path, method: str | None = None, budget: int | None = None
+) -> dict[str, Any]:
     """The summary of the run in ``run_dir`` (a folder ``hapg train`` or ``hapg compare`` wrote).
 
     ``method`` names the run in reports (default: its method name, as ``hapg compare`` files
-    it). A run folder with a ``stopped.json`` is summarized as stopped. Raises ValueError
-    naming the file when the run's files are missing or malformed, or when it has logged no
-    return yet.
+    it). ``budget`` is the probes the run was asked for (default: ``total_steps`` of its
+    config.json, which keeps the budget the run was started with; a study that extends a run
+    passes the new one). The curve and the final return count the rows logged up to the
+    budget. A run folder with a ``stopped.json`` is summarized as stopped; one that stopped
+    before it logged any return has an empty curve. Raises ValueError naming the file when the
+    run's files are missing or malformed, or when it has not reached its budget and did not
+    stop.
     """
     folder = Path(run_dir)
     config_path, progress_path = folder / "config.json", folder / "progress.csv"
     try:
         record = json.loads(config_path.read_text())
         config = record["config"]
-        env, algo, seed, budget = (
-            config["env"],
-            config["algo"],
-            config["seed"],
-            config["total_steps"],
-        )
+        env, algo, seed = config["env"], config["algo"], config["seed"]
+        budget = int(config["total_steps"] if budget is None else budget)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as error:
         raise ValueError(
             f"{config_path}: expected the config.json of a hapg run ({type(error).__name__}: "
             f"{error})"
         ) from None
-    rows, columns = _read_progress(progress_path)
+    stopped_early = (folder / STOPPED_NAME).exists() and (
+        not progress_path.exists() or progress_path.stat().st_size == 0
+    )  # stopped before the logger wrote its first row
+    rows, columns = ([], [PROBES, RETURN]) if stopped_early else _read_progress(progress_path)
     for name in (PROBES, RETURN):
         if name not in columns:
             raise ValueError(f"{progress_path}: no {name} column")
@@ -126,11 +134,6 @@ def summarize_run(run_dir: str | Path, method: str | None = None) -> dict[str, A
         for row in rows
         if row.get(PROBES) not in ("", None) and row.get(RETURN) not in ("", None)
     ]
-    if not pairs:
-        raise ValueError(f"{progress_path}: no row with both {PROBES} and {RETURN}")
-    probes, returns = (np.array(column, dtype=np.float64) for column in zip(*pairs, strict=True))
-    if not (np.all(np.isfinite(probes)) and np.all(np.isfinite(returns))):
-        raise ValueError(f"{progress_path}: a probe count or a return is not a finite number")
     stopped = None
     stopped_path = folder / STOPPED_NAME
     if stopped_path.exists():
@@ -138,16 +141,36 @@ def summarize_run(run_dir: str | Path, method: str | None = None) -> dict[str, A
             stopped = str(json.loads(stopped_path.read_text())["error"])
         except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"{stopped_path}: not a stop record ({e})") from None
-    elif probes[-1] < budget:
+    if not pairs and stopped is None:
+        raise ValueError(f"{progress_path}: no row with both {PROBES} and {RETURN}")
+    probes, returns = (
+        np.array(column, dtype=np.float64)
+        for column in (zip(*pairs, strict=True) if pairs else ([], []))
+    )
+    if not (np.all(np.isfinite(probes)) and np.all(np.isfinite(returns))):
+        raise ValueError(f"{progress_path}: a probe count or a return is not a finite number")
+    if stopped is None and probes[-1] < budget:
         raise ValueError(
             f"{folder}: the run has {probes[-1]:.0f} of its {budget} probes and did not stop on "
             "an error; finish it (hapg compare resumes) before summarizing it"
         )
-    grid = np.linspace(budget / CURVE_POINTS, budget, CURVE_POINTS)
-    grid = grid[grid >= probes[0]]
-    index = np.searchsorted(probes, grid, side="right") - 1  # last value seen (stats.align)
-    curve_probes = [float(probes[0]), *map(float, grid)]
-    curve_returns = [float(returns[0]), *map(float, returns[index])]
+    curve_probes: list[float] = []
+    curve_returns: list[float] = []
+    final = None
+    if pairs:
+        # The rows up to the budget (the first one even past it: a first batch larger than
+        # the budget); a stopped run's last return is carried to the budget.
+        within = probes <= budget
+        within[0] = True
+        p, r = probes[within], returns[within]
+        if stopped is not None and p[-1] < budget:
+            p, r = np.append(p, float(budget)), np.append(r, r[-1])
+        grid = np.linspace(budget / CURVE_POINTS, budget, CURVE_POINTS)
+        grid = grid[grid >= p[0]]
+        index = np.searchsorted(p, grid, side="right") - 1  # last value seen (stats.align)
+        curve_probes = [float(p[0]), *map(float, grid)]
+        curve_returns = [float(r[0]), *map(float, r[index])]
+        final = _significant(stats.final_return(p, r, FINAL_FRACTION))
     elapsed = _column(rows, ELAPSED, progress_path)
     return {
         "format": FORMAT,
@@ -157,16 +180,16 @@ def summarize_run(run_dir: str | Path, method: str | None = None) -> dict[str, A
         "algo": algo,
         "seed": seed,
         "budget": budget,
-        "num_timesteps": int(probes[-1]),
+        "num_timesteps": int(probes[-1]) if pairs else 0,
         "stopped": stopped,
-        "final_return": _significant(stats.final_return(probes, returns, FINAL_FRACTION)),
+        "final_return": final,
         "wall_seconds": _significant(elapsed[-1]) if elapsed else None,
         "env_seconds": _significant(math.fsum(_column(rows, ENV_SECONDS, progress_path))),
         "curve": {
             "probes": [_significant(p) for p in curve_probes],
             "returns": [_significant(r) for r in curve_returns],
         },
-        "config": config,
+        "config": {**config, "total_steps": budget},
         "git_commit": record.get("git_commit"),
     }
 
@@ -179,14 +202,40 @@ def summary_path(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     return Path(out_dir) / f"{name}{SUMMARY_SUFFIX}"
 
 
-def write_summary(run_dir: str | Path, out_dir: str | Path, method: str | None = None) -> Path:
+def write_summary(
+    run_dir: str | Path,
+    out_dir: str | Path,
+    method: str | None = None,
+    budget: int | None = None,
+) -> Path:
     """Write the summary of ``run_dir`` into ``out_dir`` (made if missing); returns its path.
 
     The file is replaced whole (written to a temporary name, then renamed), so a study
-    stopped mid-write never leaves half a summary.
+    stopped mid-write never leaves half a summary. A summary already there for the same
+    (task, method, seed) but other settings is an error: two studies, or two configurations
+    filed under one name, would otherwise replace each other's runs.
     """
-    summary = summarize_run(run_dir, method)
+    summary = summarize_run(run_dir, method, budget)
     path = summary_path(out_dir, summary)
+    if path.exists():
+        try:
+            existing = json.loads(path.read_text()).get("config")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            existing = None
+        if not isinstance(existing, dict):
+            existing = {}  # a damaged summary of this run: replaced
+        mine = json.loads(json.dumps(summary["config"]))  # as it reads back (lists for tuples)
+        # A longer budget continues the same run (as hapg compare resumes it).
+        differ = sorted(
+            k
+            for k in set(existing) | set(mine)
+            if k != "total_steps" and existing.get(k) != mine.get(k)
+        )
+        if existing and differ:
+            raise ValueError(
+                f"{path} holds a run of other settings ({', '.join(differ)}); give this study "
+                "other --summaries or another method name"
+            )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(summary, separators=(",", ":")) + "\n")
@@ -211,8 +260,10 @@ def read_summary(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not a run summary ({type(error).__name__}: {error})") from None
     except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: not a run summary ({type(error).__name__}: {error})") from None
-    if probes.ndim != 1 or probes.shape != returns.shape or probes.size == 0:
+    if probes.ndim != 1 or probes.shape != returns.shape:
         raise ValueError(f"{path}: curve.probes and curve.returns must be lists of one length")
+    if probes.size == 0 and summary.get("stopped") is None:
+        raise ValueError(f"{path}: an empty curve, but the run did not stop")
     if not (np.all(np.isfinite(probes)) and np.all(np.isfinite(returns))):
         raise ValueError(f"{path}: the curve has a value that is not a finite number")
     if np.any(np.diff(probes) < 0):

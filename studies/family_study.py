@@ -257,6 +257,8 @@ def _auc(summary: dict[str, Any]) -> float:
     from hapg.summaries import CURVE_POINTS
 
     returns = summary["curve"]["returns"]
+    if len(returns) == 0:  # stopped before it logged a return
+        return -math.inf
     missing = CURVE_POINTS - (len(returns) - 1)
     return float(np.mean(np.concatenate([np.full(missing, returns[0]), returns[1:]])))
 
@@ -268,9 +270,14 @@ def _stage_complete(stage: Stage) -> bool:
 
 
 def scores(stage_name: str) -> dict[str, dict[str, Any]]:
-    """Per configuration of a finished stage: its mean AUC over seeds and how many runs stopped."""
+    """Per configuration of a stage: its mean AUC over seeds and how many runs stopped, from
+    the summaries of the stage's own (configuration, seed) pairs only."""
+    stage = STAGES[stage_name]
+    expected = {(c.label, seed) for c in stage_configurations(stage) for seed in stage.seeds}
     table: dict[str, dict[str, Any]] = {}
     for s in _summaries(stage_name):
+        if (s["method"], s["seed"]) not in expected:
+            continue
         row = table.setdefault(s["method"], {"aucs": [], "stopped": 0, "algo": s["algo"]})
         row["aucs"].append(_auc(s))
         row["stopped"] += s["stopped"] is not None
@@ -327,6 +334,12 @@ def ranking(stage_names: Iterable[str]) -> list[str]:
         summaries = _summaries(name)
         r0 = float(np.mean([s["curve"]["returns"][0] for s in summaries]))
         r_ref = float(np.mean([s["final_return"] for s in summaries if s["method"] == "reinforce"]))
+        if not r_ref > r0:
+            raise SystemExit(
+                f"{name}: REINFORCE's mean final return {r_ref:.4g} is not above the initial "
+                f"return {r0:.4g}, so the normalized scores have no scale; the protocol does "
+                "not say what to rank by then"
+            )
         aucs: dict[str, list[float]] = {}
         for s in summaries:
             if s["method"] in METHODS:  # a pick (the paper presets are "algo@paper")
@@ -401,6 +414,24 @@ def run_stage(stage: Stage, n_jobs: int) -> int:
     return 1 if failed else 0
 
 
+def summarize_stage(stage: Stage) -> int:
+    """Rewrite the summary of every finished run of ``stage`` that has its folder here."""
+    from hapg.summaries import write_summary
+
+    written = 0
+    for job in stage_jobs(stage):
+        if not (job.run_dir / "progress.csv").exists():
+            continue
+        try:
+            write_summary(job.run_dir, SUMMARIES / stage.kind / stage.name, job.method,
+                          job.config.total_steps)  # fmt: skip
+            written += 1
+        except ValueError as e:  # unfinished, or its files damaged: said, not summarized
+            print(f"{job.run_dir}: {e}", file=sys.stderr)
+    print(f"{stage.name}: {written} summaries written")
+    return 0
+
+
 def _hours(stage: Stage, runs: int) -> float:
     return runs * SECONDS_PER_RUN[stage.task] / 2 / 3600
 
@@ -458,6 +489,10 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("stage", choices=sorted(STAGES))
     run.add_argument("--jobs", type=int, default=2)
     commands.add_parser("picks", help="the tuning scores and picks, from the summaries")
+    resummarize = commands.add_parser(
+        "summarize", help="rewrite a stage's summaries from its run folders (after a fix)"
+    )
+    resummarize.add_argument("stage", choices=sorted(STAGES))
     report = commands.add_parser("report", help="hapg plot of every evaluation stage's summaries")
     report.add_argument(
         "--out", type=Path, default=ROOT / "docs" / "results" / "family-study-report"
@@ -471,6 +506,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "picks":
         print_picks()
         return 0
+    if args.command == "summarize":
+        return summarize_stage(STAGES[args.stage])
     from hapg.cli import main as hapg_main
 
     return hapg_main(

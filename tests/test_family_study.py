@@ -68,20 +68,34 @@ def test_the_pick_rule(tmp_path, monkeypatch):
         suffix = c.label.split("@")[1]
         x = 1.0 if suffix == "paper" else fs._multiplier_of(suffix)
         for seed in stage.seeds:
-            # Scores rise with the step size; the largest step of svrpg's fs-b1 has the best
-            # mean but one stopped run, so the next best clean one is picked; hapg's two
-            # best are tied, and the smaller step wins.
+            # Scores rise with the step size (paper presets score as the x1 points).
             auc = 100 * x
             stopped = None
+            # svrpg's fs-b1-x3 has the best mean but one stopped run: ineligible. Its other
+            # x3 points tie, so the label's order picks fs-b2-x3.
             if c.label == "svrpg@fs-b1-x3" and seed == 100:
                 auc, stopped = 1e6, "iteration 3: log-weight past 50"
+            # hapg's two best tie at different steps: the smaller step wins.
             if c.algo == "hapg" and suffix in ("rtg-b2-x1", "rtg-b2-x3"):
                 auc = 1e5
+            # reinforce's paper preset ties with its best grid points: the paper preset counts
+            # as the largest step, so a grid point wins.
+            if c.label == "reinforce@paper":
+                auc = 300
+            # Every pagepg configuration has a stopped run: the best of them all is picked.
+            if c.algo == "pagepg" and seed == 101:
+                stopped = "iteration 9: log-weight past 50"
+                auc = 1e4 if suffix == "rtg-b1-x0.1" else auc
             fake_summary(folder, c.label, c.algo, seed, auc, stopped)
     picks = fs.picks_of("tune-cartpole")
-    assert picks["svrpg"] != "fs-b1-x3" and picks["svrpg"].endswith("-x3")
+    assert picks["svrpg"] == "fs-b2-x3"
     assert picks["hapg"] == "rtg-b2-x1"
-    assert fs._multiplier_of(picks["reinforce"]) == 3.0
+    assert picks["reinforce"] == "fs-c-x3"  # before fs-nc-x3, rtg-c-x3 and the paper preset
+    assert picks["pagepg"] == "rtg-b1-x0.1"
+    # A summary of another stage's label or seed in the folder does not count.
+    fake_summary(folder, "hapg@fs-b1-x3", "hapg", 7, 1e9)
+    fake_summary(folder, "hapg@stray", "hapg", 100, 1e9)
+    assert fs.picks_of("tune-cartpole")["hapg"] == "rtg-b2-x1"
     # Reacher is then tuned over Ψ × step sizes at each method's picked second axis.
     reacher = fs.stage_configurations(fs.STAGES["tune-reacher"])
     hapg = [c.label for c in reacher if c.algo == "hapg" and c.preset == "default"]

@@ -579,8 +579,9 @@ def test_probes_ratio_by_hand():
     never = np.tile(grid / 2, (3, 1))
     ratio, (low, high) = stats.probes_ratio_to_reference(grid, never, reference, finals)
     assert ratio == low == high == math.inf
-    # A trailing window of 10 probes is 10 grid points: the reference's mean over its last 10
-    # is 95.5 at the end, below its own final return of 100, so the ratio has no value.
+    # A trailing window of 10 probes holds 11 grid points: the reference's mean over its last
+    # 11 is 95 at the end, below its own final return of 100, so the ratio has no value; the
+    # faster one's reaches 100 once its 11 points are all at 100, at g = 60 (not asserted).
     ratio, _ = stats.probes_ratio_to_reference(grid, faster, reference, finals, window=10.0)
     assert math.isnan(ratio)
 
@@ -620,12 +621,23 @@ def test_report_against_a_reference(study, tmp_path):
     for t in tasks:
         ref = t.algos["reinforce"]
         assert ref.ratio_to_reference is not None
-        # The reference against itself reaches its own final return at its own probe count.
-        assert ref.ratio_to_reference[0] in (1.0,) or math.isnan(ref.ratio_to_reference[0])
+        # The reference against itself: one crossing over the same crossing.
+        assert ref.ratio_to_reference[0] == 1.0 or math.isnan(ref.ratio_to_reference[0])
+        # Normalized by hand from the runs' own files: R0 the mean first return, R_ref the
+        # reference's mean final return over the last 10 % of the task's budget.
+        task_runs = [r for r in runs if r.task == t.task]
+        r0 = np.mean([read_back(r.folder)[1][0] for r in task_runs])
+        end = min(read_back(r.folder)[0][-1] for r in task_runs)
+
+        def final(folder, end=end):
+            p, v = read_back(folder)
+            p, v = p[p <= end], v[p <= end]
+            return v[p >= p[-1] - 0.1 * p[-1]].mean()
+
+        r_ref = np.mean([final(r.folder) for r in task_runs if r.algo == "reinforce"])
         for a in t.algos.values():
-            assert a.normalized is not None
-            expected = (a.final - t.initial_return) / (ref.final.mean() - t.initial_return)
-            np.testing.assert_allclose(a.normalized, expected)
+            expected = [(final(r.folder) - r0) / (r_ref - r0) for r in a.runs]
+            np.testing.assert_allclose(a.normalized, expected, rtol=1e-12)
     [hapg_row] = [g for g in aggregate(tasks, "reinforce", seed=3, n_boot=300) if g.algo == "hapg"]
     pooled = np.concatenate([t.algos["hapg"].normalized for t in tasks])
     assert hapg_row.iqm == pytest.approx(stats.iqm(pooled))

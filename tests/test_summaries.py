@@ -61,8 +61,11 @@ def test_a_summary_keeps_the_curve_on_its_grid_and_the_final_return(finished):
         assert (curve["probes"][0], curve["returns"][0]) == (probes[0], pytest.approx(returns[0]))
         expected = stats.align([(probes, returns)], grid)[0]
         np.testing.assert_allclose(curve["returns"][1:], expected, rtol=5e-10)
+        # The final return counts the rows up to the budget (the last batch ends past it).
+        within = probes <= budget
+        assert not within.all()
         assert summary["final_return"] == pytest.approx(
-            stats.final_return(probes, returns, 0.1), rel=5e-10
+            stats.final_return(probes[within], returns[within], 0.1), rel=5e-10
         )
         assert summary["config"]["seed"] == summary["seed"]
         assert summary["stopped"] is None and summary["wall_seconds"] > 0
@@ -170,3 +173,76 @@ def test_configurations_in_subfolders_keep_their_own_summaries(tmp_path):
     assert [Path(r.run_dir) for r in results] == [job.run_dir for job in jobs]
     lrs = {s["method"]: s["config"]["lr"] for s in map(read_summary, (tmp_path / "s").iterdir())}
     assert lrs == {"reinforce@a": 0.05, "reinforce@b": 0.01}
+
+
+def test_a_stopped_run_folder_is_carried_to_its_budget_in_a_report(tmp_path):
+    study = plan_study(
+        [NAN_ENV_ID], ["reinforce"], [0], tmp_path / "runs", total_steps=2000,
+        settings={"batch_size": 100, "checkpoint_every": 1},
+    )  # fmt: skip
+    run_study(study, jobs=1)
+    [run] = find_runs(tmp_path / "runs")
+    assert run.stopped is not None and "not finite" in run.stopped
+    probes, returns = logged(study.jobs[0].run_dir)
+    assert probes[-1] < 2000 and run.probes[-1] == 2000 and run.returns[-1] == returns[-1]
+
+
+# Gymnasium's env checker warns of a NaN reward in the very first step, which this env returns.
+@pytest.mark.filterwarnings("ignore:.*The reward is a NaN value")
+def test_a_run_that_stops_before_logging_has_an_empty_summary(tmp_path):
+    import gymnasium as gym
+
+    env_id = "hapg_tests/NanAtOnce-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point="envs_for_tests:NanAfterEnv", max_episode_steps=5,
+                     kwargs={"after": 0})  # fmt: skip
+    study = plan_study(
+        [env_id], ["reinforce"], [0], tmp_path / "runs", total_steps=2000,
+        settings={"batch_size": 100},
+    )  # fmt: skip
+    [result] = run_study(study, jobs=1, summaries=tmp_path / "s")
+    assert result.status == "stopped", result.error
+    [path] = (tmp_path / "s").iterdir()
+    summary = read_summary(path)
+    assert summary["curve"]["probes"].size == 0 and summary["final_return"] is None
+    with pytest.raises(ValueError, match="every run in it stopped before it logged"):
+        find_runs(tmp_path / "s")
+
+
+def test_a_longer_budget_continues_the_run_and_its_summary(tmp_path):
+    settings = {"batch_size": 400}
+    first = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=800,
+                       settings=settings)  # fmt: skip
+    run_study(first, jobs=1, summaries=tmp_path / "s")
+    longer = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=1600,
+                        settings=settings)  # fmt: skip
+    run_study(longer, jobs=1, summaries=tmp_path / "s")
+    [path] = (tmp_path / "s").iterdir()
+    summary = read_summary(path)
+    assert summary["budget"] == summary["config"]["total_steps"] == 1600
+    assert summary["curve"]["probes"][-1] == 1600 and summary["num_timesteps"] >= 1600
+
+
+def test_summaries_that_would_collide_or_be_read_twice_are_refused(tmp_path):
+    study = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=800,
+                       settings={"batch_size": 400})  # fmt: skip
+    with pytest.raises(ValueError, match="inside the study folder"):
+        run_study(study, jobs=1, summaries=tmp_path / "runs" / "s")
+    from dataclasses import replace
+
+    from hapg.compare import Study
+
+    other = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "other", total_steps=800,
+                       settings={"batch_size": 200})  # fmt: skip
+    both = Study(tmp_path / "both", [*study.jobs, *other.jobs])
+    with pytest.raises(ValueError, match="would both be"):
+        run_study(both, jobs=1, summaries=tmp_path / "s")
+    # One after the other under one name: the second is refused, not written over the first.
+    run_study(study, jobs=1, summaries=tmp_path / "s")
+    [result] = run_study(other, jobs=1, summaries=tmp_path / "s")
+    assert result.status == "failed" and "holds a run of other settings (batch_size)" in (
+        result.error or ""
+    )
+    renamed = Study(other.out, [replace(job, method="reinforce@small") for job in other.jobs])
+    assert run_study(renamed, jobs=1, summaries=tmp_path / "s")[0].status == "skipped"
+    assert len(list((tmp_path / "s").iterdir())) == 2
