@@ -465,6 +465,28 @@ def _planned_runs(stage: Stage) -> int:
     return per_stage[stage.name] * len(stage.seeds)
 
 
+def picks_markdown(stage_name: str) -> str:
+    """One row per method of a finished tuning stage: its pick, the pick's mean AUC, the
+    best and worst configuration's, and how many configurations had a run stop."""
+    table = scores(stage_name)
+    picks = picks_of(stage_name)
+    lines = [
+        "| method | pick | pick's mean AUC | best / worst mean AUC of its configurations "
+        "| configurations with a stopped run |",
+        "|---|---|---:|---|---:|",
+    ]
+    for algo in METHODS:
+        rows = {label: row for label, row in table.items() if row["algo"] == algo}
+        aucs = [row["auc"] for row in rows.values()]
+        n_stopped = sum(row["stopped"] > 0 for row in rows.values())
+        pick = f"{algo}@{picks[algo]}"
+        lines.append(
+            f"| {algo} | `{pick}` | {rows[pick]['auc']:.1f} | {max(aucs):.1f} / {min(aucs):.1f} "
+            f"| {n_stopped} of {len(rows)} |"
+        )
+    return "\n".join(lines)
+
+
 def print_picks() -> None:
     for name in ("tune-cartpole", "tune-reacher"):
         stage = STAGES[name]
@@ -479,6 +501,7 @@ def print_picks() -> None:
             print(f"{label:30s} {aucs}  mean {row['auc']:9.2f}  stopped {row['stopped']}")
         if _stage_complete(stage):
             print(json.dumps(picks_of(name), indent=1))
+            print(picks_markdown(name))
 
 
 def main(argv: list[str] | None = None) -> int:

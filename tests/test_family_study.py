@@ -92,6 +92,11 @@ def test_the_pick_rule(tmp_path, monkeypatch):
     assert picks["hapg"] == "rtg-b2-x1"
     assert picks["reinforce"] == "fs-c-x3"  # before fs-nc-x3, rtg-c-x3 and the paper preset
     assert picks["pagepg"] == "rtg-b1-x0.1"
+    # The cart-pole's evaluation: every pick under its method's name, and the two paper presets.
+    evaluation = fs.stage_configurations(fs.STAGES["eval-cartpole"])
+    assert [c.label for c in evaluation] == [*fs.METHODS, "hapg@paper", "reinforce@paper"]
+    [svrpg] = [c for c in evaluation if c.algo == "svrpg"]
+    assert svrpg.settings() == fs.grid_configuration("svrpg", "CartPole", "fs-b2", 3.0).settings()
     # A summary of another stage's label or seed in the folder does not count.
     fake_summary(folder, "hapg@fs-b1-x3", "hapg", 7, 1e9)
     fake_summary(folder, "hapg@stray", "hapg", 100, 1e9)
