@@ -63,17 +63,80 @@ class Configuration:
         return dict(self.overrides)
 
 
-def _step_settings(algo: str, task: str, multiplier: float) -> dict[str, Any]:
-    """The default preset's step size for ``algo`` on ``task``, times ``multiplier``."""
+CALIBRATION = SUMMARIES / "calibration.json"
+PLAIN_SGD = ("srvrpg", "stormpg", "pagepg", "harpg")
+"""The methods whose step is lr × d_t, with no normalization or Adam: a rate set on one task
+means another step length on a task whose gradients are larger."""
+
+
+def _step_settings(algo: str, task: str, multiplier: float, psi: str) -> dict[str, Any]:
+    """The reference step size of ``algo`` on ``task`` for Ψ = ``psi``, times ``multiplier``.
+
+    The reference is the default preset's, which is tuned on the cart-pole and scaled across
+    tasks as Table 1 scales Adam's rate and the normalized step. For plain SGD (and IS-MBPG's
+    and HA-MBPG's k) Table 1 says nothing, and the default carries the cart-pole's value as
+    it is. Here it is scaled so that the first step has the cart-pole's length: lr × ‖ĝ₀‖ is
+    the same on every task, with ‖ĝ₀‖ the norm of the initial policy's gradient estimate
+    (:func:`step_scale`). IS-MBPG's and HA-MBPG's first step is about k ‖ĝ₀‖^{1/3} (η₀ = k /
+    (m + ‖ĝ₀‖²)^{1/3}), so their k scales by the cube root of the same ratio.
+    """
     from hapg.presets import make_config
 
     base = make_config(task, algo, preset="default")
+    scale = 1.0 if task == "CartPole" else step_scale(task, psi)
     if algo in ("ismbpg", "hambpg"):
-        # η_t = k / (m + Σ‖ĝ‖²)^{1/3}; c scales as 1/k² so that β_1 = c η_0² stays as the
-        # default preset has it (benchmarks/family_settings.py).
-        k = _round(base.mbpg_k * multiplier)
+        # c scales as 1/k² so that β_1 = c η_0² stays as the default preset has it
+        # (benchmarks/family_settings.py).
+        k = _round(base.mbpg_k * scale ** (1.0 / 3.0) * multiplier)
         return {"mbpg_k": k, "mbpg_c": _round(base.mbpg_c * (base.mbpg_k / k) ** 2)}
+    if algo in PLAIN_SGD:
+        return {"lr": _round(base.lr * scale * multiplier)}
     return {"lr": _round(base.lr * multiplier)}
+
+
+def step_scale(task: str, psi: str) -> float:
+    """‖ĝ₀‖ on the cart-pole over ‖ĝ₀‖ on ``task``, for Ψ = ``psi``, from the calibration
+    (``python studies/family_study.py calibrate``): the mean over the tuning seeds of the norm
+    of the first gradient estimate, from 5000 probes of the initial policy, without centring
+    (as the correction methods have it) and before any baseline fit."""
+    if not CALIBRATION.exists():
+        raise SystemExit(f"no {CALIBRATION}: run `python studies/family_study.py calibrate`")
+    norms = json.loads(CALIBRATION.read_text())["norms"]
+    return float(np.mean(norms["CartPole"][psi]) / np.mean(norms[task][psi]))
+
+
+def calibrate() -> int:
+    """Measure ‖ĝ₀‖ on every task, for both Ψ, on the tuning seeds (a few seconds a task)."""
+    import tempfile
+
+    import hapg
+    from hapg.algos import ALGORITHMS
+    from hapg.presets import TABLE_1, make_config
+
+    hapg.set_num_threads(1)
+    norms: dict[str, dict[str, list[float]]] = {}
+    for task in TABLE_1:
+        for psi in ("from_start", "reward_to_go"):
+            for seed in TUNING_SEEDS:
+                config = make_config(
+                    task, "reinforce", preset="default", seed=seed, psi=psi, center_adv=False,
+                    batch_size=5000, total_steps=5000, workers=0,
+                )  # fmt: skip
+                with tempfile.TemporaryDirectory() as folder:
+                    algo = ALGORITHMS["reinforce"].from_config(config, Path(folder), verbose=0)
+                    algo.learn(5000)
+                    norm = float(algo.last_log["train/grad_norm"])
+                norms.setdefault(task, {}).setdefault(psi, []).append(norm)
+                print(f"{task:20s} {psi:13s} seed {seed}: ‖ĝ₀‖ = {norm:.6g}", flush=True)
+    CALIBRATION.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        "what": "norm of the first gradient estimate of REINFORCE (5000 probes of the initial "
+        "policy, center_adv off, no baseline fit yet), per task, Ψ and tuning seed",
+        "seeds": list(TUNING_SEEDS),
+        "norms": norms,
+    }
+    CALIBRATION.write_text(json.dumps(record, indent=1) + "\n")
+    return 0
 
 
 def _round(x: float) -> float:
@@ -103,7 +166,8 @@ def variants(algo: str) -> tuple[str, ...]:
 
 
 def grid_configuration(algo: str, task: str, variant: str, multiplier: float) -> Configuration:
-    settings = _variant_settings(algo, task, variant) | _step_settings(algo, task, multiplier)
+    variant_settings = _variant_settings(algo, task, variant)
+    settings = variant_settings | _step_settings(algo, task, multiplier, variant_settings["psi"])
     return Configuration(
         algo, f"{algo}@{variant}-x{multiplier:g}", "default", tuple(sorted(settings.items()))
     )
@@ -508,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("plan", help="every stage's runs and cost")
+    commands.add_parser("calibrate", help="the initial gradient norms that scale plain SGD steps")
     run = commands.add_parser("run", help="run (or resume) one stage")
     run.add_argument("stage", choices=sorted(STAGES))
     run.add_argument("--jobs", type=int, default=2)
@@ -524,6 +589,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "plan":
         plan()
         return 0
+    if args.command == "calibrate":
+        return calibrate()
     if args.command == "run":
         return run_stage(STAGES[args.stage], args.jobs)
     if args.command == "picks":

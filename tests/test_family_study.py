@@ -127,3 +127,27 @@ def test_the_score_counts_the_initial_return_before_a_runs_first_step():
                          "returns": np.array([-50.0, *[10.0] * len(late)])}}  # fmt: skip
     assert len(late) == 181  # 100 is itself a grid point: 19 points before it
     assert fs._auc(summary) == pytest.approx((19 * -50.0 + 181 * 10.0) / 200)
+
+
+def test_plain_sgd_steps_keep_the_cart_poles_first_step_length_on_other_tasks():
+    """lr × ‖ĝ₀‖ is the cart-pole's on Reacher for the plain-SGD methods (k × ‖ĝ₀‖^{1/3} for
+    the MBPG ones); Adam's and the normalized steps are the default preset's. Steps are kept
+    to 12 significant digits (family_study._round): a relative 5e-12 at most."""
+    import json as json_
+
+    from hapg.presets import make_config
+
+    norms = json_.loads(fs.CALIBRATION.read_text())["norms"]
+    for psi, variant in (("from_start", "fs-b1"), ("reward_to_go", "rtg-b1")):
+        ratio = np.mean(norms["CartPole"][psi]) / np.mean(norms["Reacher-v5"][psi])
+        for algo in fs.METHODS:
+            here = fs.grid_configuration(algo, "Reacher-v5", variant, 1.0).settings()
+            default = make_config("Reacher-v5", algo, preset="default")
+            if algo in fs.PLAIN_SGD:
+                assert here["lr"] == pytest.approx(default.lr * ratio, rel=1e-11)
+            elif algo in ("ismbpg", "hambpg"):
+                assert here["mbpg_k"] == pytest.approx(default.mbpg_k * ratio ** (1 / 3), rel=1e-11)
+            else:
+                assert here["lr"] == pytest.approx(default.lr, rel=1e-11)
+        cartpole = fs.grid_configuration("srvrpg", "CartPole", variant, 1.0).settings()
+        assert cartpole["lr"] == make_config("CartPole", "srvrpg", preset="default").lr
