@@ -89,8 +89,10 @@ nav:
       - Policies: api/policies.md
       - Estimators: api/estimators.md
   - Performance: performance.md
-  - Results: results.md
-  - Study protocol: study-protocol.md
+  - Results:
+      - results.md
+      - The family study's report: results/family-study-report/results.md
+      - Study protocol: study-protocol.md
   - Correctness: correctness.md
   - Development: development.md
   - Changelog: changelog.md
