@@ -501,6 +501,7 @@ def _hours(stage: Stage, runs: int) -> float:
 
 
 def plan() -> None:
+    """Every stage: its runs, how many are summarized already, and its estimated cost."""
     total = 0.0
     for stage in STAGES.values():
         try:
@@ -508,10 +509,11 @@ def plan() -> None:
             note = ""
         except SystemExit as e:
             n, note = _planned_runs(stage), f" (configurations wait on: {e})"
+        done = len(_summaries(stage.name)) if (SUMMARIES / stage.kind / stage.name).exists() else 0
         hours = _hours(stage, n)
         total += hours
-        print(f"{stage.name:22s} {n:4d} runs  ≈ {hours:5.1f} h{note}")
-    print(f"{'total':22s}            ≈ {total:5.1f} h on 2 cores")
+        print(f"{stage.name:22s} {n:4d} runs  {done:4d} summarized  ≈ {hours:5.1f} h{note}")
+    print(f"{'total':22s}                            ≈ {total:5.1f} h on 2 cores")
 
 
 def _planned_runs(stage: Stage) -> int:
