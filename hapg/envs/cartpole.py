@@ -36,7 +36,9 @@ class ContinuousCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     half_length = 0.5
     dt = 0.02
     max_force = 10.0
-    bounds = np.array([2.4, 4.0, 0.2, 4.0])  # x, ẋ, θ, θ̇: x and θ end the episode
+    x_limit = 2.4  # |x| past it ends the episode
+    theta_limit = 0.2  # and so does |θ| past it
+    bounds = np.array([x_limit, 4.0, theta_limit, 4.0])  # x, ẋ, θ, θ̇: the reset's scale
 
     def __init__(self) -> None:
         self.action_space = gym.spaces.Box(-self.max_force, self.max_force, (1,), np.float64)
@@ -53,10 +55,13 @@ class ContinuousCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     def step(
         self, action: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
+        # Python floats rather than numpy scalars: the same IEEE operations in the same order,
+        # at a fraction of numpy's per-scalar cost (this step is a third of a cart-pole run).
+        # cos and sin stay numpy's, so that their bits are what they were on every CPU.
         action = np.asarray(action, dtype=np.float64).reshape(1)
-        force = float(np.clip(action[0], -self.max_force, self.max_force))
-        x, x_dot, theta, theta_dot = self.state
-        cos, sin = np.cos(theta), np.sin(theta)
+        force = min(max(float(action[0]), -self.max_force), self.max_force)
+        x, x_dot, theta, theta_dot = self.state.tolist()
+        cos, sin = float(np.cos(theta)), float(np.sin(theta))
         total_mass = self.cart_mass + self.pole_mass
         pole_moment = self.pole_mass * self.half_length
         temp = (force + pole_moment * theta_dot**2 * sin) / total_mass
@@ -69,7 +74,7 @@ class ContinuousCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         theta_dot = theta_dot + self.dt * theta_acc
         theta = theta + self.dt * theta_dot
         self.state = np.array([x, x_dot, theta, theta_dot])
-        terminated = bool(abs(x) > self.bounds[0] or abs(theta) > self.bounds[2])
+        terminated = abs(x) > self.x_limit or abs(theta) > self.theta_limit
         # rllab pays the reward only while alive: the step that ends the episode earns 0.
-        reward = 0.0 if terminated else 10.0 - (1.0 - np.cos(theta)) - 1e-5 * force**2
+        reward = 0.0 if terminated else 10.0 - (1.0 - float(np.cos(theta))) - 1e-5 * force**2
         return self.state.copy(), float(reward), terminated, False, {}
