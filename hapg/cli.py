@@ -160,6 +160,7 @@ def _parser() -> argparse.ArgumentParser:
         help="measure every method against this one: probes to its final return, normalized "
         "scores, performance profiles (e.g. reinforce)",
     )
+    plot.add_argument("--title", help="the heading of results.md (default: Results: DIR's name)")
     return parser
 
 
@@ -392,6 +393,7 @@ def _plot(args: argparse.Namespace) -> int:
         n_boot=args.n_boot,
         seed=args.seed,
         reference=args.reference,
+        title=args.title,
     )
     for path in paths:
         print(path)

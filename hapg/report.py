@@ -583,11 +583,12 @@ def _results_md(
     seed: int,
     reference: str | None = None,
     aggregates: Sequence[Aggregate] = (),
+    title: str | None = None,
 ) -> str:
     level = f"{100 * confidence:g}%"
     n_runs = sum(len(a.runs) for t in tasks for a in t.algos.values())
     lines = [
-        f"# Results: {study_dir.name}",
+        f"# {title or f'Results: {study_dir.name}'}",
         "",
         f"{n_runs} runs from `{study_dir}`, {len(tasks)} task(s). Intervals: {level} percentile "
         f"bootstrap over seeds (Efron), {n_boot} resamples, seed {seed}; the IQM's and the "
@@ -842,14 +843,15 @@ def write_report(
     seed: int = 0,
     thresholds: Mapping[str, float] | None = None,
     reference: str | None = None,
+    title: str | None = None,
 ) -> list[Path]:
     """Write the study's figures and results.md into ``out_dir`` (default STUDY_DIR/report).
 
     Returns the paths written: each task's figure (and diagnostics figure, when logged), then
     figure-all.png, then, with a ``reference`` algorithm, profiles.png (the performance
     profiles against it), then results.md. The output is a deterministic function of the runs
-    and the arguments. Raises ValueError naming the folder when it holds no runs or a run's
-    files are malformed.
+    and the arguments. ``title`` heads results.md (default "Results: <folder name>"). Raises
+    ValueError naming the folder when it holds no runs or a run's files are malformed.
     """
     import matplotlib
 
@@ -911,7 +913,9 @@ def write_report(
         written.append(path)
     path = out / "results.md"
     tmp = path.with_name("results.tmp.md")
-    text = _results_md(root, tasks, comparisons, confidence, n_boot, seed, reference, aggregates)
+    text = _results_md(
+        root, tasks, comparisons, confidence, n_boot, seed, reference, aggregates, title
+    )
     tmp.write_text(text)
     tmp.replace(path)
     written.append(path)

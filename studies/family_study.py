@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -602,9 +603,12 @@ def main(argv: list[str] | None = None) -> int:
         return summarize_stage(STAGES[args.stage])
     from hapg.cli import main as hapg_main
 
+    os.chdir(ROOT)  # the report names its folder relative to the repository
     return hapg_main(
-        ["plot", str(SUMMARIES / "evaluate"), "--out", str(args.out), "--reference", "reinforce"]
-    )
+        ["plot", str((SUMMARIES / "evaluate").relative_to(ROOT)), "--out", str(args.out),
+         "--reference", "reinforce",
+         "--title", "The family study: every method's pick against REINFORCE's"]
+    )  # fmt: skip
 
 
 if __name__ == "__main__":
