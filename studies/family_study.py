@@ -1,16 +1,18 @@
 """The fair study of the family: every method tuned alike, then run on the evaluation seeds.
 
-    python studies/family_study.py plan                 # every stage: its jobs and its cost
+    python studies/family_study.py plan                 # every stage: runs, summarized, cost
     python studies/family_study.py run tune-cartpole    # one stage (resumes; --jobs 2)
     python studies/family_study.py picks                # each method's pick, from the summaries
     python studies/family_study.py report               # hapg plot of the evaluation summaries
+    python studies/family_study.py calibrate            # ‖ĝ₀‖ per task (scales plain SGD steps)
+    python studies/family_study.py summarize STAGE      # rewrite a stage's summaries from folders
 
 docs/study-protocol.md is the protocol this script carries out, written and committed before
 any evaluation run; the grid, the seeds, the pick rule and the stages below are its code, and
-neither may change once evaluation has started. Every finished run's summary goes under
-``docs/results/family-study/{tune,evaluate}/<stage>/`` (hapg.summaries) as it finishes; the picks and the
-report are made from those summaries alone, so that the study survives losing its run folders
-(``runs/family-study/``, which are not committed).
+none of them may change once evaluation has started. Every finished run's summary goes under
+``docs/results/family-study/{tune,evaluate}/<stage>/`` (hapg.summaries) as it finishes; the
+picks and the report are made from those summaries alone, so that the study survives losing
+its run folders (``runs/family-study/``, which are not committed).
 
 A stage that needs picks from an earlier one refuses to start until that stage is complete.
 """
@@ -40,7 +42,7 @@ METHODS = (
 TUNING_SEEDS = (100, 101)
 EVALUATION_SEEDS = tuple(range(10))
 STEP_MULTIPLIERS = (0.1, 0.3, 1.0, 3.0)
-"""Each method's step size is its default preset's times these: a factor of 30 in log steps."""
+"""Each method's step size is its reference step times these: a factor of 30 in log steps."""
 
 # Seconds of one run on one core, measured in the quick study (docs/results.md; the mean of the
 # HAPG and REINFORCE runs, scaled to Table 1's budget), for the cost estimates of `plan`.
