@@ -18,6 +18,7 @@ parallelism is across jobs: a local pool of processes, or Ray tasks.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -342,12 +343,17 @@ def _run_local(
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     results = []
     with ProcessPoolExecutor(n_processes, mp_context=mp.get_context(method)) as pool:
-        pending = {pool.submit(run_job, job) for job in jobs}
+        # At most one job per process is ever submitted: the pool moves submitted jobs into
+        # its call queue ahead of time, where a Ctrl-C can no longer cancel them, and its
+        # workers would start them after the interrupt.
+        queue = iter(jobs)
+        pending = {pool.submit(run_job, job) for job in itertools.islice(queue, n_processes)}
         try:
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
                     results.append(report(future.result()))
+                    pending |= {pool.submit(run_job, job) for job in itertools.islice(queue, 1)}
         except KeyboardInterrupt as interrupt:
             # A Ctrl-C in a terminal reaches the jobs too, and each saves a checkpoint of its
             # last complete iteration; queued jobs never start. A SIGTERM to this process
