@@ -273,15 +273,13 @@ def _read_run(folder: Path) -> Run:
         cos_probes, cos_values = _pairs(rows, PROBES, COSINE, progress_path)
         if cos_probes.size:
             cosine = (cos_probes, cos_values)
-    stopped = None
-    stopped_path = folder / summaries.STOPPED_NAME
-    if stopped_path.exists():
+    stopped = summaries.read_stop(folder)
+    if stopped is not None:
         # A run that stopped on an error keeps its last return to its budget, as in summaries.
         try:
-            stopped = str(json.loads(stopped_path.read_text())["error"])
             budget = float(config["total_steps"])
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise ValueError(f"{stopped_path}: not a stop record ({error})") from None
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{config_path}: no total_steps ({error})") from None
         if probes[-1] < budget:
             probes, returns = np.append(probes, budget), np.append(returns, returns[-1])
     return Run(folder, env, algo, seed, probes, returns, cosine, stopped)

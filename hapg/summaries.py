@@ -49,6 +49,7 @@ __all__ = [
     "FORMAT",
     "STOPPED_NAME",
     "SUMMARY_SUFFIX",
+    "read_stop",
     "read_summary",
     "summarize_run",
     "summary_path",
@@ -96,6 +97,17 @@ def _column(rows: list[dict[str, str]], name: str, path: Path) -> list[float]:
     return values
 
 
+def read_stop(run_dir: str | Path) -> str | None:
+    """The error of a run folder's ``stopped.json`` (None if the run did not stop)."""
+    path = Path(run_dir) / STOPPED_NAME
+    if not path.exists():
+        return None
+    try:
+        return str(json.loads(path.read_text())["error"])
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a stop record ({e})") from None
+
+
 def summarize_run(
     run_dir: str | Path, method: str | None = None, budget: int | None = None
 ) -> dict[str, Any]:
@@ -134,13 +146,7 @@ def summarize_run(
         for row in rows
         if row.get(PROBES) not in ("", None) and row.get(RETURN) not in ("", None)
     ]
-    stopped = None
-    stopped_path = folder / STOPPED_NAME
-    if stopped_path.exists():
-        try:
-            stopped = str(json.loads(stopped_path.read_text())["error"])
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
-            raise ValueError(f"{stopped_path}: not a stop record ({e})") from None
+    stopped = read_stop(folder)
     if not pairs and stopped is None:
         raise ValueError(f"{progress_path}: no row with both {PROBES} and {RETURN}")
     probes, returns = (
