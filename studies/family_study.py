@@ -478,7 +478,9 @@ def stage_jobs(stage: Stage) -> list[Any]:
             preset=c.preset, total_steps=stage.budget, settings=c.settings(),
         )  # fmt: skip
         jobs += [replace(job, method=c.label) for job in planned.jobs]
-    return jobs
+    # Seed by seed, every configuration at once: a stage that is stopped, or cut to fewer
+    # seeds (the protocol's cut order), then has the same seeds done for every configuration.
+    return sorted(jobs, key=lambda job: job.config.seed)
 
 
 def _summary_of(stage: Stage, job: Any) -> Path:

@@ -43,6 +43,20 @@ def test_every_configuration_is_a_valid_run(tmp_path, monkeypatch):
     assert doubled[0].config.m0 == 2 * single[0].config.m0
 
 
+def test_jobs_run_seed_by_seed(tmp_path, monkeypatch):
+    # A stage stopped part way, or cut to fewer seeds, must leave every configuration with
+    # the same seeds done: all of seed 0's runs are queued before any of seed 1's.
+    monkeypatch.setattr(fs, "RUNS", tmp_path)
+    stage = fs.STAGES["eval-reacher"]
+    jobs = fs.stage_jobs(stage)
+    labels = {c.label for c in fs.stage_configurations(stage)}
+    per_seed = len(labels)
+    for k, seed in enumerate(stage.seeds):
+        block = jobs[k * per_seed : (k + 1) * per_seed]
+        assert {job.config.seed for job in block} == {seed}
+        assert {job.method for job in block} == labels
+
+
 def fake_summary(
     folder: Path, label: str, algo: str, seed: int, auc: float, stopped=None, estimator=None,
     env="hapg/ContinuousCartPole-v0",
