@@ -238,6 +238,27 @@ def test_a_ctrl_c_with_an_idle_pool_worker_keeps_the_running_jobs_checkpoint(tmp
         assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
 
 
+def _terminate_and_check_stopped(
+    proc: subprocess.Popen[str], study: Path, runs: list[Path], timeout: float
+) -> None:
+    """SIGTERM to a running `hapg compare`; then check that it exits as interrupted, that its
+    running jobs (``runs``) saved a checkpoint at the interrupt and stopped, and that no
+    waiting job started."""
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=timeout)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    sizes = [(r / "progress.csv").stat().st_size for r in runs]
+    time.sleep(2)
+    assert [(r / "progress.csv").stat().st_size for r in runs] == sizes  # nothing still running
+    started = sorted(p for p in study.iterdir() if p.name.startswith("CartPole"))
+    assert started == sorted(runs)  # the waiting jobs never started
+    for run in runs:
+        _, meta = load_checkpoint(run)
+        with (run / "progress.csv").open() as f:
+            assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
+
+
 def test_a_killed_compare_stops_its_jobs_and_keeps_their_checkpoints(tmp_path):
     """SIGTERM to `hapg compare` alone: the running jobs save checkpoints and stop (none is
     left running), and the jobs still waiting never start. Four jobs on two processes: the
@@ -253,20 +274,7 @@ def test_a_killed_compare_stops_its_jobs_and_keeps_their_checkpoints(tmp_path):
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not all((r / "checkpoint.npz").exists() for r in runs):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130, stderr
-    assert "interrupted" in stderr and "Traceback" not in stderr
-    sizes = [(r / "progress.csv").stat().st_size for r in runs]
-    time.sleep(2)
-    assert [(r / "progress.csv").stat().st_size for r in runs] == sizes  # nothing still running
-    assert sorted(p.name for p in study.iterdir() if p.name.startswith("CartPole")) == [
-        r.name for r in runs
-    ]  # the waiting jobs (seeds 2 and 3) never started
-    for run in runs:
-        _, meta = load_checkpoint(run)
-        with (run / "progress.csv").open() as f:
-            assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
+    _terminate_and_check_stopped(proc, study, runs, timeout=60)
 
 
 def test_a_killed_compare_on_ray_stops_its_jobs_and_keeps_their_checkpoints(tmp_path):
@@ -288,16 +296,4 @@ def test_a_killed_compare_on_ray_stops_its_jobs_and_keeps_their_checkpoints(tmp_
         runs = sorted(r.parent for r in study.glob("CartPole-*/checkpoint.npz"))
         time.sleep(0.2)
     assert len(runs) == 2, "two jobs should have started on the instance's two CPUs"
-    proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr
-    assert "interrupted" in stderr and "Traceback" not in stderr
-    sizes = [(r / "progress.csv").stat().st_size for r in runs]
-    time.sleep(2)
-    assert [(r / "progress.csv").stat().st_size for r in runs] == sizes  # nothing still running
-    started = sorted(p for p in study.iterdir() if p.name.startswith("CartPole"))
-    assert started == runs  # the waiting jobs never started
-    for run in runs:
-        _, meta = load_checkpoint(run)
-        with (run / "progress.csv").open() as f:
-            assert meta["csv_rows"] == meta["iteration"] == len(list(csv.DictReader(f)))
+    _terminate_and_check_stopped(proc, study, runs, timeout=120)
