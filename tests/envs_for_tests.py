@@ -105,3 +105,31 @@ class CrashEnv(RecordingEnv):
 CRASH_ID = "hapg_tests/Crash-v0"
 if CRASH_ID not in gym.registry:
     gym.register(CRASH_ID, entry_point="envs_for_tests:CrashEnv", max_episode_steps=5)
+
+
+#: The environment variable that arms CrashOnceEnv: the path of a run's checkpoint.
+CRASH_ONCE_VARIABLE = "HAPG_TESTS_CRASH_ONCE_AFTER"
+
+
+class CrashOnceEnv(RecordingEnv):
+    """Rewards −a², and ends its process once, at the first step after the checkpoint named by
+    ``$HAPG_TESTS_CRASH_ONCE_AFTER`` exists (a node lost in mid-run). A file beside the
+    checkpoint records the crash, so the run's retry goes on. Unarmed, it never crashes."""
+
+    def step(self, action):
+        import os
+        from pathlib import Path
+
+        armed = os.environ.get(CRASH_ONCE_VARIABLE)
+        if armed and Path(armed).exists():
+            marker = Path(armed).with_name("crashed-once")
+            if not marker.exists():
+                marker.touch()
+                os._exit(3)
+        obs, _, terminated, truncated, info = super().step(action)
+        return obs, -float(np.sum(np.square(action))), terminated, truncated, info
+
+
+CRASH_ONCE_ID = "hapg_tests/CrashOnce-v0"
+if CRASH_ONCE_ID not in gym.registry:
+    gym.register(CRASH_ONCE_ID, entry_point="envs_for_tests:CrashOnceEnv", max_episode_steps=7)

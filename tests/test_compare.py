@@ -192,6 +192,38 @@ def test_a_ray_job_whose_worker_dies_fails_and_the_others_finish(tmp_path, monke
     assert [r.status for r in others] == ["done", "done"]
 
 
+def test_a_ray_job_whose_worker_dies_once_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    # Ray runs a task again when its worker dies (up to 3 times); the retry must resume from
+    # the run's last checkpoint and end with the numbers of a run that never crashed.
+    ray = pytest.importorskip("ray", reason="the Ray backend needs the 'ray' extra")
+    from envs_for_tests import CRASH_ONCE_ID, CRASH_ONCE_VARIABLE
+
+    monkeypatch.chdir(tmp_path)  # as above: not the checkout's root
+    settings = {**HAPG_TINY, "checkpoint_every": 2}  # 10 iterations; checkpoints at 2, 4, ...
+
+    def study(out: Path) -> hapg.compare.Study:
+        return plan_study([f"envs_for_tests:{CRASH_ONCE_ID}"], ["hapg"], [0], out,
+                          total_steps=2000, settings=settings)  # fmt: skip
+
+    unbroken = study(tmp_path / "local")
+    assert [r.status for r in run_study(unbroken, jobs=1)] == ["done"]
+    crashing = study(tmp_path / "ray")
+    run_dir = crashing.jobs[0].run_dir
+    tests = str(Path(__file__).resolve().parent)  # where the workers find envs_for_tests
+    env_vars = {"PYTHONPATH": tests, CRASH_ONCE_VARIABLE: str(run_dir / "checkpoint.npz")}
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": env_vars})  # fmt: skip
+    try:
+        results = run_study(crashing, backend="ray")
+    finally:
+        ray.shutdown()
+    assert (run_dir / "crashed-once").exists()  # its first worker did die, after a checkpoint
+    assert [r.status for r in results] == ["done"]
+    assert rows(run_dir) == rows(unbroken.jobs[0].run_dir)
+    theta = hapg.load(run_dir).policy.get_params()
+    assert theta.tobytes() == hapg.load(unbroken.jobs[0].run_dir).policy.get_params().tobytes()
+
+
 def test_hapg_with_restarts_is_filed_and_reported_as_its_own_method(tmp_path):
     from hapg.report import find_runs
 
