@@ -55,6 +55,10 @@ METHODS = (
 )  # fmt: skip
 TUNING_SEEDS = (100, 101)
 EVALUATION_SEEDS = tuple(range(10))
+HUMANOID_SEEDS = (0, 1)
+"""The Humanoids' seeds: 3 in the plan, 2 since the protocol's first cut was applied on
+2026-12-24, before their first run, when the measured costs ran over the plan (the protocol
+page gives the figures)."""
 STEP_MULTIPLIERS = (0.1, 0.3, 1.0, 3.0)
 """Each method's step size is its reference step times these: a factor of 30 in log steps."""
 
@@ -244,8 +248,8 @@ STAGES = {
               _budget("Reacher-v5")),
         Stage("eval-swimmer", "evaluate", "Swimmer-v5", EVALUATION_SEEDS, _budget("Swimmer-v5")),
         Stage("eval-walker2d", "evaluate", "Walker2d-v5", EVALUATION_SEEDS, _budget("Walker2d-v5")),
-        Stage("eval-humanoid", "evaluate", "Humanoid-v5", (0, 1, 2), _budget("Humanoid-v5")),
-        Stage("eval-humanoidstandup", "evaluate", "HumanoidStandup-v5", (0, 1, 2),
+        Stage("eval-humanoid", "evaluate", "Humanoid-v5", HUMANOID_SEEDS, _budget("Humanoid-v5")),
+        Stage("eval-humanoidstandup", "evaluate", "HumanoidStandup-v5", HUMANOID_SEEDS,
               _budget("HumanoidStandup-v5")),
     )
 }  # fmt: skip
