@@ -177,7 +177,7 @@ def test_the_answer_reads_the_question_from_the_report(tmp_path, monkeypatch):
         "hapg": np.minimum(100.0, 400 * grid / budget),
         "harpg": 20 * grid / budget,
     }
-    # The same runs stand for the Humanoid's complete stage (3 seeds: listed, not counted)
+    # The same runs stand for the Humanoid's complete stage (fewer seeds: listed, not counted)
     # and, REINFORCE's alone, for Reacher's stage half run (left out of the report).
     stages = [("eval-cartpole", "hapg/ContinuousCartPole-v0", curves),
               ("eval-humanoid", "Humanoid-v5", curves),
@@ -209,11 +209,14 @@ def test_the_answer_reads_the_question_from_the_report(tmp_path, monkeypatch):
     text = page.read_text()
     assert text.startswith("# Results\n\nbefore\n") and text.endswith(f"{fs.END_MARK}\nafter\n")
     assert "old" not in text
-    assert "The protocol runs 4 of the 6 tasks on 10 seeds and the other 2 on 3" in text
+    few = len(fs.HUMANOID_SEEDS)
+    assert f"The protocol runs 4 of the 6 tasks on 10 seeds and the other 2 on {few}" in text
     assert "Complete so far: 1 of the 4, and 1 of the other 2" in text
     assert "- hapg: 1 of the 1 tasks it ran: CartPole" in text
-    assert "  - Humanoid-v5 (3 seeds, not counted): ratio 0.26, interval [0.26, 0.26]" in text
-    assert "  - Humanoid-v5 (3 seeds, not counted): ratio never, interval [never, never]" in text
+    assert f"  - Humanoid-v5 ({few} seeds, not counted): ratio 0.26, interval [0.26, 0.26]" in text
+    assert (
+        f"  - Humanoid-v5 ({few} seeds, not counted): ratio never, interval [never, never]" in text
+    )
     assert "- harpg: 0 of the 1 tasks it ran" in text and "Met by: hapg." in text
     assert "| CartPole | harpg | 3 | never [never, never] |" in text  # the report's own table
     assert "Reacher" not in text  # half run: in neither the test nor the table
