@@ -70,6 +70,12 @@ def _as_array(x: ArrayLike) -> Any:
     return x if isinstance(x, np.ndarray) else np.asarray(x)
 
 
+def _as_observations(obs: ArrayLike) -> Any:
+    """Observations to act on, as float64: an env's float32 observations (the cart-pole's)
+    widen exactly, and a float64 array passes through without a copy."""
+    return np.asarray(obs, dtype=np.float64)
+
+
 class _MLPPolicy:
     """What both policies share: θ, and the batched calls into the core."""
 
@@ -291,7 +297,7 @@ class GaussianMLPPolicy(_MLPPolicy):
 
     def mode(self, obs: ArrayLike) -> FloatArray:
         """The mean action: shape (act_dim,) for one observation, (N, act_dim) for a batch."""
-        return self._core.mode(_as_array(obs))
+        return self._core.mode(_as_observations(obs))
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> FloatArray:
         """μ(s) + e^λ ⊙ z with z ~ N(0, I); shaped like :meth:`mode`.
@@ -300,7 +306,7 @@ class GaussianMLPPolicy(_MLPPolicy):
         the same ``rng`` state gives the same actions, but not the numbers that
         ``rng.standard_normal`` would have given.
         """
-        return self._core.sample(_as_array(obs), rng)
+        return self._core.sample(_as_observations(obs), rng)
 
     def stepper(
         self,
@@ -362,16 +368,16 @@ class CategoricalMLPPolicy(_MLPPolicy):
 
     def probs(self, obs: ArrayLike) -> FloatArray:
         """Action probabilities: shape (n_actions,) for one observation, (N, n_actions) for a batch."""
-        return self._core.probs(_as_array(obs))
+        return self._core.probs(_as_observations(obs))
 
     def mode(self, obs: ArrayLike) -> Any:
         """The most likely action: an int for one observation, int64 (N,) for a batch."""
-        return self._core.mode(_as_array(obs))
+        return self._core.mode(_as_observations(obs))
 
     def sample(self, obs: ArrayLike, rng: np.random.Generator) -> Any:
         """An action per observation, by inverse CDF with one uniform draw from ``rng``'s bit
         generator each (drawn in the core)."""
-        return self._core.sample(_as_array(obs), rng)
+        return self._core.sample(_as_observations(obs), rng)
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.n_actions, self.hidden_sizes)

@@ -1053,3 +1053,17 @@ def test_importance_terms_of_an_empty_batch_are_zeros() -> None:
             obs, actions, zero, zero, lengths, 1.0, th + 1, **options
         )
         assert np.all(g == 0) and np.all(a == 0) and lw.shape == (0,)
+
+
+def test_float32_observations_act_as_their_exact_float64_widening():
+    # Acting on an env's own observations (the cart-pole's are float32) needs no cast by the
+    # user; float32 → float64 is exact, so the actions are those of the widened array.
+    obs32 = np.random.default_rng(3).normal(size=(5, 3)).astype(np.float32)
+    obs64 = obs32.astype(np.float64)
+    np.testing.assert_array_equal(GAUSS.mode(obs32), GAUSS.mode(obs64))
+    np.testing.assert_array_equal(CAT.mode(obs32), CAT.mode(obs64))
+    np.testing.assert_array_equal(CAT.probs(obs32[0]), CAT.probs(obs64[0]))
+    for policy in (GAUSS, CAT):
+        a = policy.sample(obs32, np.random.default_rng(7))
+        b = policy.sample(obs64, np.random.default_rng(7))
+        np.testing.assert_array_equal(a, b)
