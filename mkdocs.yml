@@ -88,6 +88,7 @@ nav:
       - Sampling: api/sampling.md
       - Policies: api/policies.md
       - Estimators: api/estimators.md
+      - Studies: api/studies.md
   - Performance: performance.md
   - Results:
       - results.md

@@ -1,6 +1,6 @@
 """Every method of the family on the paper's continuous cart-pole, 3 seeds each: a smoke study.
 
-    python examples/compare_family.py                      # about 8 minutes on 2 cores
+    python examples/compare_family.py                      # 10 min on 2 cores (docs/algorithms.md)
     python examples/compare_family.py --out runs/family --seeds 3 --total-steps 500000
 
 It runs the two commands a user would type,

@@ -1,6 +1,6 @@
 """Compose a method of your own from the family's axes, train it, and compare it with HAPG.
 
-    python examples/custom_estimator.py                    # about 3 minutes on 2 cores
+    python examples/custom_estimator.py                    # five short cart-pole runs
 
 Every method of hapg is one recursion with a few axes (docs/algorithms.md): the correction
 (Hessian-aided or importance-weighted), its anchor, the restart rule, the momentum and the step

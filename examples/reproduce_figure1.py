@@ -7,10 +7,10 @@
 The full study is Table 1 as printed (``preset="paper"``): six tasks, both algorithms, 10
 seeds, each run with the paper's budget; for a seed, both algorithms start from the same
 random policy, as in the paper. It has not been run in full: scaled from the quick study's
-run times it takes about a day on 2 cores, most of it Humanoid and HumanoidStandup, whose
-linear-baseline fits dominate. ``--quick`` runs 3 seeds, the full budget on the cart-pole,
-Swimmer and Reacher, and shorter runs on Walker2d, Humanoid and HumanoidStandup: about 53
-minutes on 2 cores, as measured for docs/results.md.
+run times (docs/study-protocol.md gives them per task) it takes about 13 hours on 2 cores,
+most of it Humanoid and HumanoidStandup. ``--quick`` runs 3 seeds, the full budget on the
+cart-pole, Swimmer and Reacher, and shorter runs on Walker2d, Humanoid and HumanoidStandup:
+43 minutes on 2 cores, as measured for docs/results.md.
 
 Re-running the same command skips finished runs and resumes interrupted ones. The figures and
 tables go to OUT/report (``hapg plot OUT`` makes them again). ``--backend ray`` runs each job

@@ -2,8 +2,9 @@
 
     python examples/train_walker2d.py [--algo hapg|reinforce] [--total-steps 3000000] [--seed 0]
 
-The paper's budget is 3 million system probes; on 2 cores that takes about an hour. Pass a
-smaller --total-steps for a first look. Ctrl-C saves a checkpoint; continue with
+The paper's budget is 3 million system probes. With 2 workers on 2 cores that took 3 to 4
+minutes per algorithm (`python benchmarks/bench_training_share.py`, which times this very run;
+benchmarks/results_training_share.txt). Pass a smaller --total-steps for a first look. Ctrl-C saves a checkpoint; continue with
 ``hapg train --resume runs/example-walker2d-ALGO``.
 """
 

@@ -75,7 +75,8 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="DIR",
         help="continue the run in DIR (or from a checkpoint file of it, such as "
-        "DIR/checkpoint-previous.npz); other flags, if given, must equal the run's own",
+        "DIR/checkpoint-previous.npz); --total-steps sets a new budget, and the other "
+        "settings flags, if given, must equal the run's own",
     )
     train.add_argument(
         "--set",
