@@ -251,25 +251,38 @@ def test_tensorboard_gets_every_iteration(tmp_path):
 
 def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
     """tensorboardX imports PyTorch, where it is installed, for type hints alone: 2 s of every
-    run's start. hapg's writer hides it for that import; a later ``import torch`` works."""
-    import importlib.util
+    run's start. hapg's writer hides it for that import; a later ``import torch`` works.
+
+    A stand-in ``torch`` package, first on the child's path, records each import of it in a
+    file: the test needs no PyTorch, and runs wherever tensorboardX is installed."""
+    import os
     import subprocess
     import sys
 
     pytest.importorskip("tensorboardX")
-    if importlib.util.find_spec("torch") is None:
-        pytest.skip("PyTorch is not installed, so tensorboardX cannot import it anyway")
+    fake = tmp_path / "fake" / "torch"
+    fake.mkdir(parents=True)
+    imported = tmp_path / "torch-imported"
+    (fake / "__init__.py").write_text(
+        f"import pathlib\npathlib.Path({str(imported)!r}).touch()\nclass Tensor: ...\n"
+    )
     script = (
         "import sys, pathlib\n"
         "from hapg.logger import _tensorboard_writer\n"
         f"w = _tensorboard_writer(pathlib.Path({str(tmp_path)!r}))\n"
         "w.add_scalar('a', 1.0, 0); w.close()\n"
-        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+        "assert 'torch' not in sys.modules, 'torch is in sys.modules'\n"
+        f"assert not pathlib.Path({str(imported)!r}).exists(), 'torch was imported'\n"
         "import torch\n"
-        "print(type(torch.zeros(1)).__name__)\n"
+        "print(torch.Tensor.__name__)\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    path = os.pathsep.join([str(tmp_path / "fake"), os.environ.get("PYTHONPATH", "")])
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True,
+        env={**os.environ, "PYTHONPATH": path},
+    )  # fmt: skip
     assert done.returncode == 0 and done.stdout.strip() == "Tensor", done.stderr
+    assert imported.exists()  # the later import did reach the stand-in
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
 
 
