@@ -362,6 +362,8 @@ def test_coin_frequency_is_p(p: float) -> None:
     for count, n, q in ((coins.sum(), len(coins), p), (twice.sum(), len(twice), p * p)):
         sigma = math.sqrt(n * q * (1.0 - q))
         assert abs(count - n * q) <= COIN_SIGMAS * sigma, (count, n * q, sigma)
+        # Not a check of the code: it keeps the bound the docstring states true of its
+        # constants, should COIN_DRAWS or COIN_SIGMAS change.
         assert bernstein_tail(n, q, COIN_SIGMAS * sigma) < 5e-5
 
 

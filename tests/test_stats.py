@@ -607,9 +607,27 @@ def test_report_against_a_reference(study, tmp_path):
     assert {(c.algo, c.other) for c in comparisons} == {("hapg", "reinforce")}
     for t in tasks:
         ref = t.algos["reinforce"]
-        assert ref.ratio_to_reference is not None
-        # The reference against itself: one crossing over the same crossing.
-        assert ref.ratio_to_reference[0] == 1.0 or math.isnan(ref.ratio_to_reference[0])
+        # The ratio by hand, with a plain loop over the report's grid: the first grid point at
+        # which a mean curve, averaged over the grid points of the trailing 2 % of the grid,
+        # reaches the reference's mean final return; hapg's over the reference's.
+        g = t.grid
+        width = report.THRESHOLD_WINDOW * g[-1]
+
+        def first_reach(curves, target, g=g, width=width):
+            mean = curves.mean(axis=0)
+            for probes in g:
+                trailing = mean[(g >= probes - width * (1 + 1e-12)) & (g <= probes)]
+                if trailing.mean() >= target:
+                    return probes
+            return math.inf
+
+        target = ref.final.mean()
+        theirs = first_reach(ref.curves, target)
+        assert math.isfinite(theirs)  # the fixture's reference does reach its own final
+        assert ref.ratio_to_reference is not None and ref.ratio_to_reference[0] == 1.0
+        hapg_ratio = t.algos["hapg"].ratio_to_reference
+        assert hapg_ratio is not None
+        assert hapg_ratio[0] == first_reach(t.algos["hapg"].curves, target) / theirs
         # Normalized by hand from the runs' own files: R0 the mean first return, R_ref the
         # reference's mean final return over the last 10 % of the task's budget.
         task_runs = [r for r in runs if r.task == t.task]
@@ -627,7 +645,7 @@ def test_report_against_a_reference(study, tmp_path):
             np.testing.assert_allclose(a.normalized, expected, rtol=1e-12)
     [hapg_row] = [g for g in aggregate(tasks, "reinforce", seed=3, n_boot=300) if g.algo == "hapg"]
     pooled = np.concatenate([t.algos["hapg"].normalized for t in tasks])
-    assert hapg_row.iqm == pytest.approx(stats.iqm(pooled))
+    assert hapg_row.iqm == stats.iqm(pooled)  # the same values, the same function
     assert hapg_row.ci[0] <= hapg_row.iqm <= hapg_row.ci[1]
     with pytest.raises(ValueError, match="no run is 'ppo'"):
         summarise(runs, reference="ppo")

@@ -58,7 +58,10 @@ def test_a_summary_keeps_the_curve_on_its_grid_and_the_final_return(finished):
         # convention, to the 10 significant digits a summary keeps: rounding d.ddddddddd × 10^e
         # moves it by at most half a unit of its last digit, 5e-10 of it, relatively.
         np.testing.assert_array_equal(curve["probes"][1:], grid)
-        assert (curve["probes"][0], curve["returns"][0]) == (probes[0], pytest.approx(returns[0]))
+        assert (curve["probes"][0], curve["returns"][0]) == (
+            probes[0],
+            pytest.approx(returns[0], rel=5e-10),
+        )
         expected = stats.align([(probes, returns)], grid)[0]
         np.testing.assert_allclose(curve["returns"][1:], expected, rtol=5e-10)
         # The final return counts the rows up to the budget (the last batch ends past it).
@@ -186,7 +189,8 @@ def test_a_stopped_run_is_summarized_as_stopped_and_not_run_again(tmp_path):
     assert "not finite" in summary["stopped"]
     curve = summary["curve"]
     assert curve["probes"][-1] == 2000  # carried to the budget, at the last logged return
-    assert curve["returns"][-1] == pytest.approx(logged(study.jobs[0].run_dir)[1][-1])
+    # 10 significant digits, as above: within 5e-10 of the logged value, relatively.
+    assert curve["returns"][-1] == pytest.approx(logged(study.jobs[0].run_dir)[1][-1], rel=5e-10)
     [run] = find_runs(tmp_path / "summaries")
     assert run.stopped is not None
 
