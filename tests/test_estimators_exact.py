@@ -23,8 +23,13 @@ Tolerances, and where they come from:
   Richardson extrapolations, plus the differences' rounding 3ε·|∇J|/(h/4)), about 4e-12
   here; the tests allow 10 times it, as tests/test_policies.py does, plus ROUNDING. (Over
   300 random cases the largest error was 3% of this tolerance.)
-- QUADRATURE: the integrated correction uses 12-node Gauss–Legendre on [0, 1], and its error
-  is taken to be |I₁₂ − I₈|, the change from the 8-node rule. The integrand
+- QUADRATURE: the integrated correction uses 12-node Gauss–Legendre on [0, 1]. Its error is
+  measured on the oracle, not on the estimator under test: the same rule applied to the
+  oracle's integrand m(a) = ∇²J(θ(a))·v (Richardson, as FD) misses the exact integral
+  ∇J(θ + v) − ∇J(θ) by |Q₁₂(m̃) − ∫m|, and Q₁₂(m) by at most Σ_i w_i·FD_FACTOR·bound_i more
+  (``quadrature_error``). An unbiased estimator's Q₁₂ equals Q₁₂(m) up to rounding, so that
+  sum bounds its distance to the exact integral; a biased one, however it depends on a, cannot
+  widen its own tolerance. Why 12 nodes suffice: the integrand
   a ↦ Σ_τ p_{θ(a)}(τ) Δ(θ(a); τ, v) = ∇²J(θ(a))·v is analytic in a: it is a finite sum of
   products of softmax probabilities and their derivatives, and the softmax of logits that
   depend analytically on a (affine for a linear policy, through tanh for a hidden layer) has
@@ -36,9 +41,9 @@ Tolerances, and where they come from:
   ρ = π/2 + √(1 + π²/4) ≈ 3.4, and Gauss–Legendre's error is at most
   (64/15)·max|f|·ρ^(−2Q)/(ρ² − 1) (Trefethen, Approximation Theory and Approximation
   Practice, Thm. 19.3). A hidden layer narrows the strip by a factor of order its weights.
-  From Q = 8 to Q = 12 the bound falls by ρ^(−8) ≈ 6e-5, so |I₁₂ − I₈| over-estimates the
-  12-node error by about that factor. Measured on random cases, the error against the exact
-  difference is up to ~2e-9 at Q = 6, ~1e-12 at Q = 8 and ~3e-16 (rounding) at Q = 12.
+  From Q = 8 to Q = 12 the bound falls by ρ^(−8) ≈ 6e-5. Measured on random cases, the error
+  against the exact difference is up to ~2e-9 at Q = 6, ~1e-12 at Q = 8 and ~3e-16
+  (rounding) at Q = 12, so the FD part of the tolerance is the larger.
 """
 
 from __future__ import annotations
@@ -71,7 +76,7 @@ from hapg.returns import PsiKind, discounted_returns
 
 ROUNDING = 1e-12
 FD_FACTOR = 10.0
-QUAD_NODES, QUAD_CHECK_NODES = 12, 8
+QUAD_NODES = 12
 
 Correction = Callable[
     [Policy, Batch, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
@@ -262,13 +267,24 @@ def integrated_correction(case: Case, correction: Correction, nodes: int):
     return total, magnitude
 
 
+def quadrature_error(case: Case, truth: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A bound on |Q₁₂(m) − ∫₀¹ m(a) da| for m(a) = ∇²J(θ(a))·v, from the oracle alone
+    (QUADRATURE): the rule on the Richardson m̃ against ``truth`` = ∫m, plus the FD error of
+    m̃ at the nodes, weighed by the rule."""
+    x, w = np.polynomial.legendre.leggauss(QUAD_NODES)
+    rule, fd = np.zeros_like(truth), np.zeros_like(truth)
+    for a, weight in zip((x + 1) / 2, w / 2, strict=True):
+        m, bound = case.hvp(case.theta + a * case.v)
+        rule, fd = rule + weight * m, fd + weight * bound
+    return np.abs(rule - truth) + FD_FACTOR * fd
+
+
 def check_integrated(case: Case, correction: Correction) -> float:
     """∫₀¹ E[Δ(θ(a); τ(a), v)] da against ∇J(θ + v) − ∇J(θ) (QUADRATURE + ROUNDING; the
     exact difference of two complex-step gradients carries rounding only)."""
     got, magnitude = integrated_correction(case, correction, QUAD_NODES)
-    coarse, _ = integrated_correction(case, correction, QUAD_CHECK_NODES)
     truth = case.gradient(case.theta + case.v) - case.gradient(case.theta)
-    return excess(got, truth, np.abs(got - coarse) + rounding(truth, magnitude))
+    return excess(got, truth, quadrature_error(case, truth) + rounding(truth, magnitude))
 
 
 def check_pairs(case: Case, correction: Correction) -> float:

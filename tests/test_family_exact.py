@@ -30,10 +30,10 @@ Tolerances, and where they come from:
   |θ_t| ≤ 2, and ≤ 3.5 in the mutation cases: still order one. Measured over 200 Hypothesis
   examples per test, the largest error was 1.8e-4 of this tolerance.
 - QUADRATURE: the Hessian-aided step integrates a₁, a₂ of a pair by the tensor product of the
-  12-node Gauss–Legendre rule, its error taken as the change from the 8-node rule, with the
-  suite's analyticity argument: the integrand is analytic in each a separately, and the tensor
-  rule's error is at most the sum of the two 1-D rules' errors (the rule's weights are positive
-  and sum to 1), each overestimated by |I₁₂ − I₈| by the factor ρ⁻⁸ ≈ 6e-5. The variance
+  12-node Gauss–Legendre rule. The pair's ĉ is the mean of its two tuples', so for an unbiased
+  estimator the tensor rule gives the 1-D rule's Q₁₂(m) of m(a) = ∇²J(θ(a))·v (the weights sum
+  to 1); its error is measured on the oracle (tests/test_estimators_exact.py,
+  ``quadrature_error``), never on the estimator under test. The variance
   comparison of mutation (e) uses v of up to 2.5 per coordinate, which narrows the strip, so
   it uses 32 nodes against 24 (their difference is ~2e-15 there).
 - BINOMIAL: the coin is checked with 5 standard deviations of Binomial(n, p); see
@@ -61,12 +61,12 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from numpy.typing import NDArray
 from test_estimators_exact import (
-    QUAD_CHECK_NODES,
     QUAD_NODES,
     Case,
     cases,
     excess,
     expectation,
+    quadrature_error,
     scaled_examples,
 )
 
@@ -330,9 +330,11 @@ def test_hessian_aided_momentum_step_is_unbiased(step) -> None:
     Gauss–Legendre rule (QUADRATURE + ROUNDING). Ψ "from_start"."""
     case, beta, d_prev = step
     got, magnitude = hessian_step(case, beta, d_prev, QUAD_NODES)
-    coarse, _ = hessian_step(case, beta, d_prev, QUAD_CHECK_NODES)
-    truth = step_truth(beta, d_prev, case.gradient(case.theta + case.v), case.gradient(case.theta))
-    assert excess(got, truth, np.abs(got - coarse) + rounding(truth, magnitude)) <= 1.0
+    now, prev = case.gradient(case.theta + case.v), case.gradient(case.theta)
+    truth = step_truth(beta, d_prev, now, prev)
+    # The rule enters only through (1 − β)·E[ĉ_t], whose exact value is ∇J(θ_t) − ∇J(θ_{t−1}).
+    quadrature = (1.0 - beta) * quadrature_error(case, now - prev)
+    assert excess(got, truth, quadrature + rounding(truth, magnitude)) <= 1.0
 
 
 # -- 4: PAGE's coin, and SVRPG's snapshot ------------------------------------------------------
