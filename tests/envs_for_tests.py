@@ -73,8 +73,7 @@ if NAN_ENV_ID not in gym.registry:
 
 class ShortOrLongEnv(RecordingEnv):
     """Episodes of 1 or of 40 steps, chosen at reset from the env's own stream, with a 2 ms
-    sleep per step: two workers on it finish their shares 78 ms apart when their first
-    episodes differ, far more than any scheduling delay."""
+    sleep per step (so that a batch of many steps takes a known least time)."""
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = super().reset(seed=seed)
@@ -83,6 +82,32 @@ class ShortOrLongEnv(RecordingEnv):
 
     def step(self, action):
         time.sleep(0.002)
+        return super().step(action)
+
+
+class HeldShortOrLongEnv(ShortOrLongEnv):
+    """ShortOrLongEnv whose 40-step episodes wait before their last step for as long as the
+    file ``hold`` exists (at most ``HOLD_SECONDS``, after which it writes ``hold``.timed-out
+    and goes on). A test holds the long worker with it, and releases it when the short
+    worker's part has come back: the order of events is then fixed, not left to timing."""
+
+    HOLD_SECONDS = 60.0
+
+    def __init__(self, hold: str) -> None:
+        super().__init__()
+        self.hold = hold
+
+    def step(self, action):
+        import os
+
+        if self.end_at == 40 and self.t == self.end_at - 1:
+            deadline = time.monotonic() + self.HOLD_SECONDS
+            while os.path.exists(self.hold):
+                if time.monotonic() > deadline:
+                    with open(self.hold + ".timed-out", "w"):
+                        pass
+                    break
+                time.sleep(0.001)
         return super().step(action)
 
 

@@ -5,13 +5,15 @@ Everything here is exact: counts, bit-for-bit equalities and closed forms.
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_for_tests import RecordingEnv, ShortOrLongEnv
+from envs_for_tests import HeldShortOrLongEnv, RecordingEnv, ShortOrLongEnv
 from numpy.typing import NDArray
 
 import hapg
@@ -418,33 +420,42 @@ def _one_step_shares(env, policy, theta, call: int) -> list[hapg.batch.Batch]:
     ]
 
 
-def test_sample_parts_hands_over_the_part_that_comes_back_early():
+def test_sample_parts_hands_over_the_part_that_comes_back_early(tmp_path):
+    # The order of events is fixed, not timed: on a call whose two shares are uneven (one
+    # episode of 1 step, one of 40), the long worker waits before its last step while the
+    # file `hold` exists, and the test removes it only when the short part is handed over.
+    # A sampler that waited for both parts would hand over none (after the env's timeout).
     policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
     theta = policy.get_params()
-    local = make_env(ShortOrLongEnv)
+    local = make_env(ShortOrLongEnv)  # the same episodes, for the expected shares
+    hold = tmp_path / "hold"
     uneven = 0
-    early: list[tuple[int, hapg.batch.Batch, float]] = []
-    with Sampler(ShortOrLongEnv, policy, horizon=50, seed=0, workers=2) as s:
+    early: list[tuple[int, hapg.batch.Batch, bool]] = []
+
+    def on_early_part(i: int, part: hapg.batch.Batch) -> None:
+        early.append((i, part, hold.exists()))  # still held: the other worker is still out
+        hold.unlink(missing_ok=True)
+
+    factory = functools.partial(HeldShortOrLongEnv, hold=str(hold))
+    with Sampler(factory, policy, horizon=50, seed=0, workers=2) as s:
         for k in range(6):
+            shares = _one_step_shares(local, policy, theta, call=k)
+            lengths = [share.n_steps for share in shares]
+            if sorted(lengths) == [1, 40]:
+                hold.touch()
             early.clear()
-            parts = s.sample_parts(
-                2, theta, on_early_part=lambda i, p: early.append((i, p, time.perf_counter()))
-            )
-            returned = time.perf_counter()
+            parts = s.sample_parts(2, theta, on_early_part=on_early_part)
             # Part w is worker w's share, whatever order they finished in.
-            for part, share in zip(
-                parts, _one_step_shares(local, policy, theta, call=k), strict=True
-            ):
+            for part, share in zip(parts, shares, strict=True):
                 for field in ("obs", "actions", "rewards", "lengths"):
                     np.testing.assert_array_equal(getattr(part, field), getattr(share, field))
-            lengths = [part.n_steps for part in parts]
             assert len(early) <= 1
-            if sorted(lengths) == [1, 40]:  # one share ended 39 steps (78 ms) early
+            if sorted(lengths) == [1, 40]:
                 uneven += 1
-                assert len(early) == 1
-                i, part, at = early[0]
-                assert part is parts[i] and lengths[i] == 1
-                assert returned - at > 0.03  # handed over while the other worker stepped
+                assert len(early) == 1, "the short part was not handed over while held"
+                i, part, held = early[0]
+                assert part is parts[i] and lengths[i] == 1 and held
+    assert not Path(f"{hold}.timed-out").exists()
     assert uneven > 0  # the seeds give at least one uneven call (fixed by seed=0)
 
 
@@ -459,9 +470,11 @@ def test_one_batch_is_out_at_a_time_and_close_drops_it_without_waiting():
         assert len(s.collect()) == 2 and not s.busy
         with pytest.raises(RuntimeError, match="no batch"):
             s.collect()
-        s.submit(1000, theta)  # 500 steps of 2 ms per worker: at least 1 s
+        # 20,000 steps of at least 2 ms on each worker: at least 40 s to sample. A close that
+        # waited for them would take that long; one that drops them, a process shutdown.
+        s.submit(40_000, theta)
         closing = time.perf_counter()
-    assert time.perf_counter() - closing < 0.5
+    assert time.perf_counter() - closing < 20.0
 
 
 def test_worker_failure_is_reported():
