@@ -283,8 +283,14 @@ def test_linear_baseline_is_zero_until_fitted_then_fits_a_linear_target():
     phi = linear_features(batch.obs, batch.step_index)
     w = np.linspace(-1.0, 1.0, phi.shape[1])
     baseline.fit(batch, phi @ w)
-    # A target in the feature span is fitted up to the ridge term λ = 1e-5 (relative size ~λ/σ²).
-    np.testing.assert_allclose(baseline.predict(batch), phi @ w, atol=1e-3)
+    # A target y = Φw in the feature span: the ridge fit's prediction misses it by
+    # Φ(ΦᵀΦ + λI)⁻¹λw, whose norm is at most max_σ λσ/(σ² + λ)·‖w‖ = (√λ/2)‖w‖ (at σ = √λ);
+    # plus the fit's rounding, 2κε‖Φ‖‖w‖ with κ the stacked system's (as above; ~1e-11 here).
+    lam = baseline.reg_coeff
+    stacked = np.vstack([phi, np.sqrt(lam) * np.eye(phi.shape[1])])
+    rounding = 2 * np.linalg.cond(stacked) * np.finfo(float).eps * np.linalg.norm(phi, 2)
+    miss = np.linalg.norm(baseline.predict(batch) - phi @ w)
+    assert miss <= (0.5 * np.sqrt(lam) + rounding) * np.linalg.norm(w)
     restored = LinearFeatureBaseline()
     restored.set_state(baseline.get_state())
     np.testing.assert_array_equal(restored.predict(batch), baseline.predict(batch))

@@ -69,12 +69,13 @@ def test_iqm_along_an_axis_is_the_iqm_of_each_slice():
         for axis in (0, 1):
             ours = stats.iqm(x, axis=axis)
             m = x.shape[axis]
-            theirs = np.apply_along_axis(
-                lambda v, m=m: statistics.fmean(sorted(v)[m // 4 : m - m // 4]), axis, x
-            )
-            # fmean is correctly rounded; numpy's mean of m middle values is within
-            # m·u·max|x| of the exact one (u = EPS/2), so m·EPS·max|x| bounds the gap.
-            tol = m * EPS * np.abs(x).max(axis=axis)
+            middle = np.sort(x, axis=axis).take(range(m // 4, m - m // 4), axis=axis)
+            theirs = np.apply_along_axis(statistics.fmean, axis, middle)
+            # fmean is correctly rounded; numpy's mean of the k middle values is within
+            # k·u·max|middle| of the exact one (u = EPS/2), so k·EPS·max|middle| bounds the gap
+            # (the trimmed tails, Cauchy-heavy here, do not enter it).
+            k = middle.shape[axis]
+            tol = k * EPS * np.abs(middle).max(axis=axis)
             assert np.all(np.abs(ours - theirs) <= tol)
 
 
