@@ -3,10 +3,12 @@
 //!
 //! Tolerances. A central difference with step h has truncation error h²/6·|f'''| and rounding
 //! error about ε·|f|/h (ε = 2.2e-16). Every test below uses Richardson's extrapolation
-//! D = (4·D(h/2) − D(h))/3 with h = 1e-3, whose truncation error is O(h⁴) ≈ 1e-12·|f⁽⁵⁾| and
-//! whose rounding error is about 3ε·|f|/h ≈ 7e-13·|f|. For the small nets and inputs of order
-//! one used here the derivatives are of order one to ten, so an agreement of 1e-8 relative to
-//! the larger of 1 and the exact value's size leaves a margin of about 100 over both errors.
+//! D = (4·D(h/2) − D(h))/3 with h = 1e-3, whose truncation error is h⁴/480·|f⁽⁵⁾| ≈
+//! 2e-15·|f⁽⁵⁾| and whose rounding error is about 3ε·|f|/h ≈ 7e-13·|f|. The rounding is the
+//! larger: f is a sum over the batch's rows (up to 2,705 in the chunked case), so |f| can be
+//! thousands of times the derivatives' scale, the larger of 1 and the exact value's size, and
+//! the rounding then reaches up to about 1e-9 of that scale. TOL = 1e-8 of it is above that, and
+//! far below what a defect moves a derivative by: a wrong or missing term moves it by order one.
 
 use hapg_core::policy::Head;
 use hapg_core::{CategoricalPolicy, GaussianPolicy, Policy};
@@ -517,7 +519,8 @@ fn check_importance<H: Head>(policy: &Policy<H>, c: &Case<H::Action>, per_decisi
             weighting,
         )
         .unwrap();
-    assert_close("log weights", &log_w, &terms.log_weights);
+    // The same sums of log-probability differences two ways: no differencing, rounding only.
+    assert_same_sums("log weights", &log_w, &terms.log_weights);
     let surrogate = |seeds: &[f64]| {
         let seeds = seeds.to_vec();
         move |theta: &[f64]| vec![log_prob(theta).iter().zip(&seeds).map(|(l, s)| l * s).sum()]
