@@ -9,7 +9,9 @@ H = 5 steps of Gaussian actions, with θ' = θ − v, ‖v‖∞ = 0.16: log ω 
 of about 1 over the batch (|log ω| up to 6). The normal limit needs E_θ[ω² ‖g'‖²] < ∞, and its
 rate a third moment, E_θ[ω³ ‖g'‖³] < ∞; for Gaussians of standard deviations σ (at θ) and σ'
 (at θ') both hold when σ'² < 1.5 σ², and here σ'/σ ≤ e^0.16 ≈ 1.17 per action dimension.
-Over 5 other seeds of the two tests the largest |z| was 2.97 (3.84 allowed). The seed is
+The level is the normal limit's: at M = 10⁴, with weights this skewed, it is an approximation
+that Berry–Esseen does not bound anywhere near 1e-3, and the evidence that it holds here is
+empirical: over 5 other seeds of the two tests the largest |z| was 2.97 (3.84 allowed). The seed is
 fixed, so the tests are deterministic; each states its resolution (the intervals' half-widths
 against the exact value), and shows that biased weights, computed on the same batch, fall
 outside the interval.
