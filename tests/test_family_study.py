@@ -419,3 +419,24 @@ def test_run_puts_a_saved_run_back_finishes_it_and_drops_the_spent_copy(
     assert "resumes from the saved" in out and "done in" in out
     assert fs._summary_of(stage, job).exists()
     assert not copy.exists()
+
+
+def test_the_stop_kinds_are_read_from_hapg_s_own_messages(tmp_path):
+    # The report tells a log-weight stop from a non-finite one by its message; these are the
+    # messages hapg raises, so a reworded one shows up here, not as "other" in the report.
+    from envs_for_tests import NAN_ENV_ID
+
+    import hapg
+
+    small = dict(seed=4, verbose=0, workers=0, m0=600, m=200, epoch_length=3)
+    runs = [
+        hapg.SRVRPG("CartPole", run_dir=tmp_path / "w", max_log_weight=1e-9, **small),
+        hapg.REINFORCE(NAN_ENV_ID, run_dir=tmp_path / "n", seed=0, verbose=0, workers=0,
+                       batch_size=400, horizon=50),
+    ]  # fmt: skip
+    messages = []
+    for run in runs:
+        with pytest.raises(hapg.TrainingError) as stop:
+            run.learn(20_000)
+        messages.append(str(stop.value))
+    assert fs._stops([{"stopped": message} for message in messages]) == "2 (1 log ω, 1 non-finite)"
