@@ -59,6 +59,9 @@ HUMANOID_SEEDS = (0, 1)
 """The Humanoids' seeds: 3 in the plan, 2 since the protocol's first cut was applied on
 2026-12-24, before their first run, when the measured costs ran over the plan (the protocol
 page gives the figures)."""
+DROPPED_TASKS = ("HumanoidStandup-v5",)
+"""Tasks the study does not run: HumanoidStandup since the protocol's second cut, applied on
+2026-12-24 from the first Humanoid runs' measured speed, before any HumanoidStandup run."""
 STEP_MULTIPLIERS = (0.1, 0.3, 1.0, 3.0)
 """Each method's step size is its reference step times these: a factor of 30 in log steps."""
 
@@ -252,7 +255,10 @@ STAGES = {
         Stage("eval-humanoidstandup", "evaluate", "HumanoidStandup-v5", HUMANOID_SEEDS,
               _budget("HumanoidStandup-v5")),
     )
+    if s.task not in DROPPED_TASKS
 }  # fmt: skip
+EVALUATED_TASKS = tuple(t for t in SECONDS_PER_RUN if t not in DROPPED_TASKS)
+"""The tasks with an evaluation stage, in the plan's order."""
 
 
 def stage_configurations(stage: Stage) -> list[Configuration]:
@@ -825,7 +831,7 @@ def complete_evaluation_stages() -> list[str]:
         except SystemExit:  # its configurations wait on a stage that is not complete
             return False
 
-    names = [evaluation_stage_of(t) for t in SECONDS_PER_RUN]
+    names = [evaluation_stage_of(t) for t in EVALUATED_TASKS]
     return [name for name in names if complete(STAGES[name])]
 
 
@@ -845,19 +851,23 @@ def answer_markdown(report_md: str) -> str:
     folders = [SUMMARIES / "evaluate" / name for name in stages]
     runs = find_runs(folders) if folders else []
     tasks, _ = summarise(runs, reference="reinforce", **REPORT_SETTINGS) if runs else ([], [])
-    evaluations = [STAGES[evaluation_stage_of(t)] for t in SECONDS_PER_RUN]
-    n_ten = sum(len(e.seeds) >= 10 for e in evaluations)
+    evaluations = [STAGES[evaluation_stage_of(t)] for t in EVALUATED_TASKS]
+    n_all, n_ten = len(SECONDS_PER_RUN), sum(len(e.seeds) >= 10 for e in evaluations)
+    n_few = len(evaluations) - n_ten
     few = sorted({len(e.seeds) for e in evaluations if len(e.seeds) < 10})
     ten_seeds = {STAGES[name].task for name in stages if len(STAGES[name].seeds) >= 10}
     counted = [t for t in tasks if t.task in ten_seeds]
+    runs_on = [f"{n_ten} of the {n_all} tasks on 10 seeds"]
+    if n_few:
+        runs_on.append(f"{n_few} on {', '.join(map(str, few))}, which cannot count")
+    if DROPPED_TASKS:
+        runs_on.append(f"not {', '.join(DROPPED_TASKS)} (dropped by the protocol's cut order)")
     lines = [
         f"**The question's test** (a probes ratio whose 90 % interval ends at or below "
         f"{GOAL_RATIO}, on at least {GOAL_TASKS} tasks over 10 seeds. The protocol runs "
-        f"{n_ten} of the {len(evaluations)} tasks on 10 seeds and the other "
-        f"{len(evaluations) - n_ten} on {', '.join(map(str, few))}, which cannot count, so "
-        f"the issue's {GOAL_TASKS} of {len(evaluations)} means {GOAL_TASKS} of these {n_ten}. "
-        f"Complete so far: {len(counted)} of the {n_ten}, and {len(tasks) - len(counted)} of "
-        f"the other {len(evaluations) - n_ten}):",
+        f"{'; '.join(runs_on)}; so the issue's {GOAL_TASKS} of {n_all} means {GOAL_TASKS} of "
+        f"these {n_ten}. Complete so far: {len(counted)} of the {n_ten}, and "
+        f"{len(tasks) - len(counted)} of the other {n_few}):",
         "",
     ]
 
