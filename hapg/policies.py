@@ -71,9 +71,10 @@ def _as_array(x: ArrayLike) -> Any:
 
 
 def _as_observations(obs: ArrayLike) -> Any:
-    """Observations to act on, as float64: an env's float32 observations (the cart-pole's)
-    widen exactly, and a float64 array passes through without a copy."""
-    return np.asarray(obs, dtype=np.float64)
+    """Observations to act on: an env's float32 observations (the cart-pole's) widen exactly
+    to float64; anything else goes as :func:`_as_array` gives it, for the core to check."""
+    array = _as_array(obs)
+    return array.astype(np.float64) if array.dtype == np.float32 else array
 
 
 class _MLPPolicy:

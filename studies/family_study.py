@@ -13,7 +13,8 @@
 
 docs/study-protocol.md is the protocol this script carries out, written and committed before
 any evaluation run; the grid, the seeds, the pick rule and the stages below are its code, and
-none of them may change once evaluation has started. Every finished run's summary goes under
+none of them may change once evaluation has started, except by the protocol's fixed cut order
+(applied on 2026-12-24: see HUMANOID_SEEDS and DROPPED_TASKS). Every finished run's summary goes under
 ``docs/results/family-study/{tune,evaluate}/<stage>/`` (hapg.summaries) as it finishes; the
 picks and the report are made from those summaries alone, so that the study survives losing
 its run folders (``runs/family-study/``, which are not committed).
@@ -693,7 +694,6 @@ def _planned_runs(stage: Stage) -> int:
         "eval-swimmer": 1 + 3 + 2,
         "eval-walker2d": 1 + 2 + 1,
         "eval-humanoid": 2,
-        "eval-humanoidstandup": 2,
         "diagnose-cartpole": len(METHODS) + 2,
         "diagnose-reacher": len(METHODS) + 2,
     }
@@ -887,7 +887,7 @@ def answer_markdown(report_md: str) -> str:
             if t.task not in ten_seeds and config in t.algos:
                 ratio = t.algos[config].ratio_to_reference
                 lines.append(
-                    f"  - {t.task} ({len(STAGES[evaluation_stage_of(t.task)].seeds)} seeds, "
+                    f"  - {t.task} ({len({run.seed for run in t.algos[config].runs})} seeds, "
                     "not counted): "
                     + (f"ratio {_ratio(ratio[0])}, interval [{_ratio(ratio[1][0])}, "
                        f"{_ratio(ratio[1][1])}]" if ratio else "no ratio")

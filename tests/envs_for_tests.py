@@ -138,18 +138,22 @@ CRASH_ONCE_VARIABLE = "HAPG_TESTS_CRASH_ONCE_AFTER"
 
 class CrashOnceEnv(RecordingEnv):
     """Rewards −a², and ends its process once, at the first step after the checkpoint named by
-    ``$HAPG_TESTS_CRASH_ONCE_AFTER`` exists (a node lost in mid-run). A file beside the
-    checkpoint records the crash, so the run's retry goes on. Unarmed, it never crashes."""
+    ``$HAPG_TESTS_CRASH_ONCE_AFTER`` exists (a node lost in mid-run). First it copies the
+    checkpoint and progress.csv into a folder ``crashed-once`` beside them, which also tells
+    the run's retry to go on. Unarmed, it never crashes."""
 
     def step(self, action):
         import os
+        import shutil
         from pathlib import Path
 
         armed = os.environ.get(CRASH_ONCE_VARIABLE)
         if armed and Path(armed).exists():
-            marker = Path(armed).with_name("crashed-once")
-            if not marker.exists():
-                marker.touch()
+            kept = Path(armed).with_name("crashed-once")
+            if not kept.exists():
+                kept.mkdir()
+                shutil.copy(armed, kept / Path(armed).name)
+                shutil.copy(Path(armed).with_name("progress.csv"), kept / "progress.csv")
                 os._exit(3)
         obs, _, terminated, truncated, info = super().step(action)
         return obs, -float(np.sum(np.square(action))), terminated, truncated, info

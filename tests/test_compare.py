@@ -217,8 +217,16 @@ def test_a_ray_job_whose_worker_dies_once_resumes_from_its_checkpoint(tmp_path, 
         results = run_study(crashing, backend="ray")
     finally:
         ray.shutdown()
-    assert (run_dir / "crashed-once").exists()  # its first worker did die, after a checkpoint
+    kept = run_dir / "crashed-once"  # what the run had written when its first worker died
+    assert kept.exists()
     assert [r.status for r in results] == ["done"]
+    # Resumed, not started again: the rows up to the checkpoint are the first worker's own,
+    # to the byte (wall-clock columns included, which a fresh start would write anew).
+    _, meta = hapg.checkpoint.load_checkpoint(kept / "checkpoint.npz")
+    rows_kept = 1 + int(meta["csv_rows"])  # the header, then the checkpointed rows
+    assert rows_kept >= 3
+    before = (kept / "progress.csv").read_text().splitlines()[:rows_kept]
+    assert (run_dir / "progress.csv").read_text().splitlines()[:rows_kept] == before
     assert rows(run_dir) == rows(unbroken.jobs[0].run_dir)
     theta = hapg.load(run_dir).policy.get_params()
     assert theta.tobytes() == hapg.load(unbroken.jobs[0].run_dir).policy.get_params().tobytes()

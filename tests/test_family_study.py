@@ -184,8 +184,9 @@ def test_the_answer_reads_the_question_from_the_report(tmp_path, monkeypatch):
               ("eval-reacher", "Reacher-v5", {"reinforce": curves["reinforce"]})]  # fmt: skip
     for stage_name, env, stage_curves in stages:
         folder = tmp_path / "evaluate" / stage_name
+        seeds = fs.HUMANOID_SEEDS if stage_name == "eval-humanoid" else range(3)
         for method, curve in stage_curves.items():
-            for seed in range(3):
+            for seed in seeds:
                 fake_summary(folder, method, method, seed, 0.0, env=env)
                 [path] = folder.glob(f"*-{method}-seed{seed}.summary.json")
                 summary = json.loads(path.read_text())

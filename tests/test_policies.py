@@ -1067,3 +1067,7 @@ def test_float32_observations_act_as_their_exact_float64_widening():
         a = policy.sample(obs32, np.random.default_rng(7))
         b = policy.sample(obs64, np.random.default_rng(7))
         np.testing.assert_array_equal(a, b)
+    # Only float32 is widened: other dtypes are still the core's to refuse, by name.
+    for dtype in (np.int64, np.float16, np.longdouble):
+        with pytest.raises(ValueError, match="obs: expected a numpy array of dtype float64"):
+            GAUSS.mode(obs64.astype(dtype))

@@ -285,10 +285,11 @@ def test_linear_baseline_is_zero_until_fitted_then_fits_a_linear_target():
     baseline.fit(batch, phi @ w)
     # A target y = Φw in the feature span: the ridge fit's prediction misses it by
     # Φ(ΦᵀΦ + λI)⁻¹λw, whose norm is at most max_σ λσ/(σ² + λ)·‖w‖ = (√λ/2)‖w‖ (at σ = √λ);
-    # plus the fit's rounding, 2κε‖Φ‖‖w‖ with κ the stacked system's (as above; ~1e-11 here).
+    # plus the fit's rounding, 2κε‖Φ‖‖w‖ with κ that of ΦᵀΦ + λI, the system the core's
+    # Cholesky solves (as in the test above).
     lam = baseline.reg_coeff
-    stacked = np.vstack([phi, np.sqrt(lam) * np.eye(phi.shape[1])])
-    rounding = 2 * np.linalg.cond(stacked) * np.finfo(float).eps * np.linalg.norm(phi, 2)
+    gram = phi.T @ phi + lam * np.eye(phi.shape[1])
+    rounding = 2 * np.linalg.cond(gram) * np.finfo(float).eps * np.linalg.norm(phi, 2)
     miss = np.linalg.norm(baseline.predict(batch) - phi @ w)
     assert miss <= (0.5 * np.sqrt(lam) + rounding) * np.linalg.norm(w)
     restored = LinearFeatureBaseline()
@@ -477,10 +478,12 @@ def test_one_batch_is_out_at_a_time_and_close_drops_it_without_waiting():
         with pytest.raises(RuntimeError, match="no batch"):
             s.collect()
         # 20,000 steps of at least 2 ms on each worker: at least 40 s to sample. A close that
-        # waited for them would take that long; one that drops them, a process shutdown.
+        # waited for them would take that long, and one that first gave a busy worker
+        # close()'s 2 s join before ending it at least 2 s; one that drops them ends both
+        # workers at once (a process shutdown, well under a second even on a loaded machine).
         s.submit(40_000, theta)
         closing = time.perf_counter()
-    assert time.perf_counter() - closing < 20.0
+    assert time.perf_counter() - closing < 2.0
 
 
 def test_worker_failure_is_reported():

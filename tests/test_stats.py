@@ -627,7 +627,7 @@ def test_report_against_a_reference(study, tmp_path):
         assert math.isfinite(theirs)  # the fixture's reference does reach its own final
         assert ref.ratio_to_reference is not None and ref.ratio_to_reference[0] == 1.0
         hapg_ratio = t.algos["hapg"].ratio_to_reference
-        assert hapg_ratio is not None
+        assert hapg_ratio is not None and math.isfinite(hapg_ratio[0])
         assert hapg_ratio[0] == first_reach(t.algos["hapg"].curves, target) / theirs
         # Normalized by hand from the runs' own files: R0 the mean first return, R_ref the
         # reference's mean final return over the last 10 % of the task's budget.

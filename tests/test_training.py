@@ -277,6 +277,14 @@ def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
         "print(torch.Tensor.__name__)\n"
     )
     path = os.pathsep.join([str(tmp_path / "fake"), os.environ.get("PYTHONPATH", "")])
+    # The control: without hapg's hiding, tensorboardX does import the stand-in (else the
+    # check below would pass whatever hapg did).
+    control = subprocess.run(
+        [sys.executable, "-c", "import tensorboardX"], capture_output=True, text=True,
+        env={**os.environ, "PYTHONPATH": path},
+    )  # fmt: skip
+    assert control.returncode == 0 and imported.exists(), control.stderr
+    imported.unlink()
     done = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True,
         env={**os.environ, "PYTHONPATH": path},
