@@ -630,17 +630,25 @@ def test_hapg_steps_are_normalized_and_epochs_restart():
     # θ_{t+1} = θ_t + η d_t/‖d_t‖ (Algorithm 1): each step has length η and points along the
     # estimate it was taken with (ascent); a large batch starts every epoch of p = 3 iterations.
     run = _small(hapg.HAPG, None, lr=0.07)
-    steps, estimates, fresh = [], [], []
+    steps, estimates, fresh, sizes = [], [], [], []
 
     def record(algo):
-        steps.append(algo.policy.get_params() - algo.theta_prev)
+        theta = algo.policy.get_params()
+        steps.append(theta - algo.theta_prev)
+        sizes.append(np.abs(theta) + np.abs(algo.theta_prev))
         estimates.append(algo.estimate.copy())
         fresh.append(algo.last_log["train/epoch_start"])
 
     run.learn(3000, callback=record)
-    np.testing.assert_allclose([np.linalg.norm(s) for s in steps], 0.07, rtol=1e-12)
-    for step, d in zip(steps, estimates, strict=True):
-        np.testing.assert_allclose(step, 0.07 * d / np.linalg.norm(d), rtol=1e-12, atol=1e-15)
+    eps = np.finfo(float).eps
+    n = len(steps[0])
+    # The step read back as θ_{t+1} − θ_t carries the rounding of θ_t + s and of the
+    # subtraction, at most ε(|θ_t| + |θ_{t+1}|) a coordinate; η d/‖d‖ computed here and in the
+    # run differ by the two norms' rounding, at most about n·ε relative each.
+    for step, d, size in zip(steps, estimates, sizes, strict=True):
+        expected = 0.07 * d / np.linalg.norm(d)
+        assert np.all(np.abs(step - expected) <= 2 * n * eps * np.abs(expected) + eps * size)
+        assert abs(np.linalg.norm(step) - 0.07) <= 2 * n * eps * 0.07 + eps * np.linalg.norm(size)
     assert len(fresh) >= 4 and fresh == [int(t % 3 == 0) for t in range(len(fresh))]
 
 
@@ -691,9 +699,21 @@ def test_diagnostics_compare_the_estimate_with_a_fresh_batch_at_the_same_theta()
     cosine = g @ fresh / (np.linalg.norm(g) * np.linalg.norm(fresh))
     relative = np.linalg.norm(g - fresh) / np.linalg.norm(fresh)
     # The run adds the two halves' gradient sums before dividing, this adds them in one call:
-    # the same terms in another order, a difference of a few ε relative.
-    assert seen["log"]["diagnostics/cosine"] == pytest.approx(cosine, rel=1e-12)
-    assert seen["log"]["diagnostics/relative_error"] == pytest.approx(relative, rel=1e-12)
+    # the same N row terms ψ_h ∇ℓ_h summed in other orders, so the two fresh gradients differ
+    # by ‖δ‖ ≤ 2Nε‖Σ_h |ψ_h||∇ℓ_h|‖ / (trajectories) (Higham §3.1). The cosine moves by at
+    # most 2‖δ‖/‖f‖ (the unit vector f/‖f‖ moves by that much), the relative error by
+    # (1 + relative)‖δ‖/‖f‖; a few ε more for the last operations.
+    weights = discounted_returns(batch, c.gamma, c.psi)
+    rows = [algo.policy.grad(batch.obs[h : h + 1], batch.actions[h : h + 1], np.ones(1))
+            for h in range(len(weights))]  # fmt: skip
+    magnitude = sum(abs(w) * np.abs(row) for w, row in zip(weights, rows, strict=True))
+    eps = np.finfo(float).eps
+    delta = 2 * len(weights) * eps * np.linalg.norm(magnitude) / batch.n_trajectories
+    moved = delta / np.linalg.norm(fresh)
+    assert abs(seen["log"]["diagnostics/cosine"] - cosine) <= 2 * moved + 8 * eps
+    assert abs(seen["log"]["diagnostics/relative_error"] - relative) <= (
+        (1 + relative) * moved + 8 * eps * relative
+    )
     assert abs(cosine) < 0.999  # an independent batch: not the estimate's own batch again
 
 
