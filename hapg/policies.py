@@ -22,6 +22,7 @@ refuse); arrays of another dtype are refused with a ``ValueError`` rather than c
 from __future__ import annotations
 
 import itertools
+import math
 import numbers
 import operator
 from collections.abc import Sequence
@@ -288,7 +289,8 @@ class GaussianMLPPolicy(_MLPPolicy):
         self._core = self._new_core(obs_dim, act_dim, self.hidden_sizes)
         rng = np.random.default_rng(seed)
         sizes = (obs_dim, *self.hidden_sizes, act_dim)
-        log_std = np.full(act_dim, np.log(init_std))
+        # The C library's log: np.log's last bits differ on CPUs with AVX-512.
+        log_std = np.full(act_dim, math.log(init_std))
         self.set_params(np.concatenate([*_xavier_uniform_init(sizes, rng), log_std]))
 
     @property

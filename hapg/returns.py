@@ -40,7 +40,21 @@ def discounted_returns(batch: Batch, gamma: float, kind: PsiKind) -> NDArray[np.
     to_go = _core.reward_to_go(batch.rewards, batch.lengths, gamma)  # the recursion, in Rust
     if kind == "reward_to_go":
         return to_go
-    return to_go * np.power(gamma, batch.step_index.astype(np.float64))
+    return to_go * discount_powers(gamma, batch.step_index)
+
+
+def discount_powers(gamma: float, step_index: NDArray[np.int64]) -> NDArray[np.float64]:
+    """γ^h for each step index h, the same bits on every CPU.
+
+    Python's float power (the C library's ``pow``) over the batch's distinct h, looked up per
+    step. ``np.power`` is not used: on a CPU with AVX-512, numpy takes a vectorized path whose
+    last bits differ from ``pow``'s for about one h in twenty, and a run's numbers would then
+    depend on the machine it ran on (tests/test_golden.py checks this).
+    """
+    if len(step_index) == 0:
+        return np.zeros(0)
+    table = np.array([gamma**h for h in range(int(np.max(step_index)) + 1)], dtype=np.float64)
+    return table[step_index]
 
 
 def reward_terms(batch: Batch, gamma: float, kind: PsiKind) -> tuple[NDArray[np.float64], float]:
@@ -48,7 +62,7 @@ def reward_terms(batch: Batch, gamma: float, kind: PsiKind) -> tuple[NDArray[np.
     for ``"from_start"``, u_h = r_h and κ = γ for ``"reward_to_go"``. The importance-weighted
     correction takes Ψ in this form, to weigh each reward by the ratio up to its own step."""
     if kind == "from_start":
-        return batch.rewards * np.power(gamma, batch.step_index.astype(np.float64)), 1.0
+        return batch.rewards * discount_powers(gamma, batch.step_index), 1.0
     return batch.rewards.astype(np.float64), float(gamma)
 
 

@@ -6,7 +6,12 @@ that is not meant to move a bit must not."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 from golden_runs import GOLDEN, RUNS, kernels, mujoco_version, run, uses_mujoco
 
@@ -28,3 +33,49 @@ def test_the_run_gives_the_bits_it_gave_before(name):
         # Every column the run logged before is there, with the same text (repr of a float64).
         assert {k: row.get(k) for k in expected} == expected, f"row {i + 1}"
     assert got["theta_sha256"] == golden["theta_sha256"]
+
+
+def numpy_avx512_targets() -> list[str]:
+    """numpy's AVX-512 loops that this CPU takes (numpy picks its loops by CPU at import)."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath  # type: ignore[no-redef]
+    found = umath.__cpu_features__
+    return [t for t in umath.__cpu_dispatch__ if ("AVX512" in t or t == "X86_V4") and found.get(t)]
+
+
+@pytest.mark.parametrize("name", ["cartpole-hapg", "swimmer-reinforce"])
+def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name):
+    """The same run with numpy's AVX-512 loops turned off gives the same bits.
+
+    Some of those loops (exp, log and power) differ from the C library's in their last bits,
+    so a run that used them would give other numbers on another CPU, and the golden files
+    would only hold on machines like the one that wrote them. Only a CPU with AVX-512 has the
+    second path to compare; elsewhere the test skips, saying so.
+    """
+    targets = numpy_avx512_targets()
+    if not targets:
+        pytest.skip("numpy takes no AVX-512 loop on this CPU: there is no second path to compare")
+    code = (
+        f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+        f"import golden_runs; print(json.dumps(golden_runs.run({name!r})))"
+    )
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(targets)}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout.splitlines()[-1]) == run(name)
+
+
+def test_discount_powers_are_the_c_librarys_pow():
+    """γ^h is Python's float power, whatever the order and repetition of the step indices."""
+    from hapg.returns import discount_powers
+
+    rng = np.random.default_rng(0)
+    steps = rng.integers(0, 1000, size=5000)
+    for gamma in (0.0, 0.5, 0.99, 0.995, 1.0):
+        got = discount_powers(gamma, steps)
+        assert [float(g) for g in got] == [gamma ** int(h) for h in steps]
+    assert discount_powers(0.99, np.zeros(0, dtype=np.int64)).shape == (0,)
