@@ -14,7 +14,7 @@
 docs/study-protocol.md is the protocol this script carries out, written and committed before
 any evaluation run; the grid, the seeds, the pick rule and the stages below are its code, and
 none of them may change once evaluation has started, except by the protocol's fixed cut order
-(applied on 2026-12-24: see HUMANOID_SEEDS and DROPPED_TASKS). Every finished run's summary goes under
+(cut 1 applied on 2026-12-24: see HUMANOID_SEEDS). Every finished run's summary goes under
 ``docs/results/family-study/{tune,evaluate}/<stage>/`` (hapg.summaries) as it finishes; the
 picks and the report are made from those summaries alone, so that the study survives losing
 its run folders (``runs/family-study/``, which are not committed).
@@ -60,9 +60,6 @@ HUMANOID_SEEDS = (0, 1)
 """The Humanoids' seeds: 3 in the plan, 2 since the protocol's first cut was applied on
 2026-12-24, before their first run, when the measured costs ran over the plan (the protocol
 page gives the figures)."""
-DROPPED_TASKS = ("HumanoidStandup-v5",)
-"""Tasks the study does not run: HumanoidStandup since the protocol's second cut, applied on
-2026-12-24 from the first Humanoid runs' measured speed, before any HumanoidStandup run."""
 STEP_MULTIPLIERS = (0.1, 0.3, 1.0, 3.0)
 """Each method's step size is its reference step times these: a factor of 30 in log steps."""
 
@@ -256,9 +253,8 @@ STAGES = {
         Stage("eval-humanoidstandup", "evaluate", "HumanoidStandup-v5", HUMANOID_SEEDS,
               _budget("HumanoidStandup-v5")),
     )
-    if s.task not in DROPPED_TASKS
 }  # fmt: skip
-EVALUATED_TASKS = tuple(t for t in SECONDS_PER_RUN if t not in DROPPED_TASKS)
+EVALUATED_TASKS = tuple(SECONDS_PER_RUN)
 """The tasks with an evaluation stage, in the plan's order."""
 
 
@@ -860,8 +856,6 @@ def answer_markdown(report_md: str) -> str:
     runs_on = [f"{n_ten} of the {n_all} tasks on 10 seeds"]
     if n_few:
         runs_on.append(f"{n_few} on {', '.join(map(str, few))}, which cannot count")
-    if DROPPED_TASKS:
-        runs_on.append(f"not {', '.join(DROPPED_TASKS)} (dropped by the protocol's cut order)")
     lines = [
         f"**The question's test** (a probes ratio whose 90 % interval ends at or below "
         f"{GOAL_RATIO}, on at least {GOAL_TASKS} tasks over 10 seeds. The protocol runs "

@@ -212,9 +212,9 @@ def test_the_answer_reads_the_question_from_the_report(tmp_path, monkeypatch):
     assert "old" not in text
     few = len(fs.HUMANOID_SEEDS)
     assert (
-        f"The protocol runs 4 of the 6 tasks on 10 seeds; 1 on {few}, which cannot count; "
-        "not HumanoidStandup-v5 (dropped by the protocol's cut order); so the issue's 1 of 6 "
-        "means 1 of these 4. Complete so far: 1 of the 4, and 1 of the other 1"  # GOAL_TASKS 1
+        f"The protocol runs 4 of the 6 tasks on 10 seeds; 2 on {few}, which cannot count; "
+        "so the issue's 1 of 6 means 1 of these 4. Complete so far: 1 of the 4, and 1 of the "
+        "other 2"  # GOAL_TASKS 1
     ) in text
     assert "- hapg: 1 of the 1 tasks it ran: CartPole" in text
     assert f"  - Humanoid-v5 ({few} seeds, not counted): ratio 0.26, interval [0.26, 0.26]" in text
@@ -229,7 +229,7 @@ def test_the_answer_reads_the_question_from_the_report(tmp_path, monkeypatch):
     monkeypatch.setattr(fs, "_stage_complete", lambda stage: False)
     fs.write_answer(report)
     text = page.read_text()
-    assert "Complete so far: 0 of the 4, and 0 of the other 1" in text and "Met by: none." in text
+    assert "Complete so far: 0 of the 4, and 0 of the other 2" in text and "Met by: none." in text
     page.write_text("# Results\n")
     with pytest.raises(SystemExit, match="no <!-- family-study: begin"):
         fs.write_answer(report)
