@@ -196,6 +196,25 @@ def test_closed_form_gradient_matches_finite_differences() -> None:
         assert abs(gradient[k] - fd) <= 10 * bound, (k, gradient[k], fd, bound)
 
 
+def assert_whole_batch_is_the_mean(
+    whole: NDArray[np.float64], samples: NDArray[np.float64]
+) -> None:
+    """The whole-batch call equals the mean of the single-trajectory calls ``samples``.
+
+    Both are the same sum of the batch's row terms (H = 5 rows a trajectory, 5·10⁴ rows in
+    all), grouped in two orders, so they differ by rounding alone: at most 5·10⁴·ε ≈ 1.1e-11
+    of Σ|row terms| / count for a recursive sum (Higham, Accuracy and Stability of Numerical
+    Algorithms, §4.2), and much less for the blocked and pairwise sums used. The tolerance,
+    1e-10 of the mean |trajectory term| per coordinate, covers that bound while Σ|row terms| is
+    at most 9 times Σ|trajectory terms| (cancellation within 5 rows); measured, over the six
+    tests that call this, the difference is below 4e-15 of it. A defect of the batch's arithmetic moves it by far more:
+    one trajectory of 10⁴ dropped or counted twice moves the mean by about 1e-4 of it.
+    """
+    scale = np.abs(samples).mean(axis=0)
+    difference = np.abs(whole - samples.mean(axis=0))
+    assert np.all(difference <= 1e-10 * scale), (difference / scale).max()
+
+
 def assert_mean_within_bound(
     samples: NDArray[np.float64], exact: NDArray[np.float64], resolution: float
 ) -> NDArray[np.float64]:
@@ -225,7 +244,7 @@ def test_policy_gradient_mean_is_the_gradient(with_baseline: bool, resolution: f
     batch = simulate(policy, np.tile(THETA, (10000, 1)), rng)
     samples = per_trajectory(lambda b: policy_gradient(policy, b, psi(b, baseline=baseline)), batch)
     whole = policy_gradient(policy, batch, psi(batch, baseline=baseline))
-    np.testing.assert_allclose(whole, samples.mean(axis=0), rtol=1e-10, atol=1e-12)
+    assert_whole_batch_is_the_mean(whole, samples)
     assert_mean_within_bound(samples, exact_gradient(THETA), resolution)
 
 
@@ -249,7 +268,7 @@ def test_hessian_estimator_mean_is_the_hessian_vector_product() -> None:
         lambda b: hapg_correction(policy, b, psi(b, baseline=baseline), THETA - v, v), batch
     )
     whole = hapg_correction(policy, batch, weights, THETA - v, v)
-    np.testing.assert_allclose(whole, samples.mean(axis=0), rtol=1e-10, atol=1e-12)
+    assert_whole_batch_is_the_mean(whole, samples)
     standard_errors = assert_mean_within_bound(samples, exact, 1.0)
     for mutant in (sign_flip, no_reward_hessian):
         value = mutant(policy, batch, weights, THETA - v, v)
@@ -284,7 +303,7 @@ def test_correction_mean_is_the_gradient_difference() -> None:
         lambda b: hapg_correction(policy, b, psi(b, baseline=baseline), theta_prev, v), batch
     )
     whole = hapg_correction(policy, batch, weights, theta_prev, v)
-    np.testing.assert_allclose(whole, samples.mean(axis=0), rtol=1e-10, atol=1e-12)
+    assert_whole_batch_is_the_mean(whole, samples)
     standard_errors = assert_mean_within_bound(samples, exact, 1.0)
     for mutant in (sign_flip, no_reward_hessian, product_of_means, shared_alpha):
         value = mutant(policy, batch, weights, theta_prev, v)

@@ -27,6 +27,7 @@ from test_estimators_mc import (
     THETA,
     D,
     assert_mean_within_bound,
+    assert_whole_batch_is_the_mean,
     exact_gradient,
     fitted_baseline,
     make_policy,
@@ -106,7 +107,7 @@ def test_importance_weighted_correction_mean_is_the_gradient_difference(is_weigh
         ]
     )
     fresh, whole, _ = importance_correction(policy, weighed, anchor, config)
-    np.testing.assert_allclose(whole, samples.mean(axis=0), rtol=1e-10, atol=1e-12)
+    assert_whole_batch_is_the_mean(whole, samples)
     exact: NDArray[np.float64] = exact_gradient(THETA) - exact_gradient(anchor)
     standard_errors = assert_mean_within_bound(samples, exact, resolution)
     for mutant in mutants:
