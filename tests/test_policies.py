@@ -7,9 +7,12 @@ Tolerances and where they come from:
 - finite differences: `reference.richardson` returns an a-posteriori bound on its own error
   (the change between two extrapolations, plus 3ε·|f|/h of rounding); the exact value must lie
   within 10 times that bound.
-- algebraic identities (symmetry, linearity, composition): both sides are exact in real
-  arithmetic and differ by rounding alone, which for d ≤ 200 parameters is at most about
-  d·ε ≈ 4e-14 relative to the norms involved; the tests allow 1e-11 relative to those norms.
+- algebraic identities (symmetry, linearity): both sides are exact in real arithmetic and
+  differ by rounding alone, which for d ≤ 200 parameters is at most about d·ε ≈ 4e-14
+  relative to the norms involved; the tests allow 1e-11 relative to those norms.
+- composition (``hapg_terms`` against separate calls): both sides are sums of the same row
+  terms, grouped differently, so they differ by the rounding of summing n rows, at most about
+  (n + 100)·ε times the rows' absolute sum per coordinate (``row_scales``), on each side.
 """
 
 from __future__ import annotations
@@ -133,29 +136,57 @@ def test_hvp_is_linear_in_v(case: Case, alpha: float, beta: float) -> None:
 
 
 def composition(policy, obs, actions, weights, lengths, v):
-    """Σ_τ (∇log p(τ)·v) g_τ + Hv from separate calls, and the sizes of its parts."""
+    """Σ_τ (∇log p(τ)·v) g_τ + Hv from separate calls."""
     total = policy.hvp(obs, actions, weights, v)
-    parts = [np.linalg.norm(total)]
     start = 0
     for length in lengths:
         rows = slice(start, start + length)
         c_tau = policy.grad(obs[rows], actions[rows], np.ones(length)) @ v
         g_tau = policy.grad(obs[rows], actions[rows], weights[rows])
         total = total + c_tau * g_tau
-        parts.append(abs(c_tau) * np.linalg.norm(g_tau))
         start += length
-    return total, sum(parts)
+    return total
+
+
+def composition_tolerances(policy, obs, actions, weights, lengths, v):
+    """Per-coordinate rounding bounds for g = Σ_i w_i ∇ℓ_i and for Δ, from one call per row.
+
+    Each is a sum over rows, computed by hapg_terms and by the separate calls in two
+    groupings: a recursive sum of n terms errs by at most (n − 1)·ε·Σ|terms| (Higham, Accuracy
+    and Stability of Numerical Algorithms, §4.2), and each row's own value, a few dozen
+    operations through at most 3 layers of width 6, carries at most about 100·ε of its size.
+    So each side is within (n + 100)·ε·S of the exact sum, with S the rows' absolute sum:
+    S_g = Σ_i |w_i ∇ℓ_i| and S_Δ = Σ_i |w_i ∇²ℓ_i v| + Σ_τ (Σ_{i∈τ} |∇ℓ_i·v|)(Σ_{i∈τ} |w_i ∇ℓ_i|).
+    The two sides may differ by twice that.
+    """
+    n = len(weights)
+    rows = [
+        (policy.grad(obs[i : i + 1], actions[i : i + 1], np.ones(1)),
+         policy.hvp(obs[i : i + 1], actions[i : i + 1], weights[i : i + 1], v))
+        for i in range(n)
+    ]  # fmt: skip
+    grads = np.array([g for g, _ in rows])
+    weighted = np.abs(weights[:, None] * grads)
+    delta_scale = np.abs(np.array([h for _, h in rows])).sum(axis=0)
+    start = 0
+    for length in lengths:
+        part = slice(start, start + length)
+        delta_scale += np.abs(grads[part] @ v).sum() * weighted[part].sum(axis=0)
+        start += length
+    factor = 2 * (n + 100) * EPS
+    return factor * weighted.sum(axis=0), factor * delta_scale
 
 
 @given(cases())
 def test_hapg_terms_equal_per_trajectory_composition(case: Case) -> None:
     """delta = Σ_τ (∇log p(τ)·v) g_τ + Σ_h w_h ∇²ℓ_h v, each piece from a separate call."""
-    p = case.policy
-    g, delta = p.hapg_terms(case.obs, case.actions, case.weights, case.lengths, case.v)
+    p, args = case.policy, (case.obs, case.actions, case.weights, case.lengths, case.v)
+    g, delta = p.hapg_terms(*args)
     expected_g = p.grad(case.obs, case.actions, case.weights)
-    expected, scale = composition(p, case.obs, case.actions, case.weights, case.lengths, case.v)
-    assert np.linalg.norm(g - expected_g) <= 1e-11 * np.linalg.norm(expected_g) + 1e-300
-    assert np.linalg.norm(delta - expected) <= 1e-11 * scale + 1e-300
+    expected = composition(p, *args)
+    g_tol, delta_tol = composition_tolerances(p, *args)
+    assert np.all(np.abs(g - expected_g) <= g_tol)
+    assert np.all(np.abs(delta - expected) <= delta_tol)
 
 
 CHUNK = hapg._core.CHUNK
@@ -191,13 +222,15 @@ def test_hapg_terms_on_batches_of_several_chunks(lengths: list[int], kind: str) 
     n = sum(lengths)
     case = Case(kind, 4, 3, [6], n, seed=n)
     lengths_array = np.array(lengths, dtype=np.int64)
-    g, delta = case.policy.hapg_terms(case.obs, case.actions, case.weights, lengths_array, case.v)
-    expected, scale = composition(
-        case.policy, case.obs, case.actions, case.weights, lengths_array, case.v
-    )
+    args = (case.obs, case.actions, case.weights, lengths_array, case.v)
+    g, delta = case.policy.hapg_terms(*args)
+    expected = composition(case.policy, *args)
     expected_g = case.policy.grad(case.obs, case.actions, case.weights)
-    assert np.linalg.norm(g - expected_g) <= 1e-11 * np.linalg.norm(expected_g)
-    assert np.linalg.norm(delta - expected) <= 1e-11 * scale
+    g_tol, delta_tol = composition_tolerances(case.policy, *args)
+    assert np.all(np.abs(g - expected_g) <= g_tol), np.max(np.abs(g - expected_g) / g_tol)
+    assert np.all(np.abs(delta - expected) <= delta_tol), np.max(
+        np.abs(delta - expected) / delta_tol
+    )
 
 
 def correction_loop(case: Case, theta_prev, v, alphas, lengths):
