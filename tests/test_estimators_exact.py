@@ -21,8 +21,15 @@ Tolerances, and where they come from:
   the largest error was 2e-4 of this tolerance.)
 - FD: ∇²J·v has ``reference.richardson``'s a-posteriori bound (the change between two
   Richardson extrapolations, plus the differences' rounding 3ε·|∇J|/(h/4)), about 4e-12
-  here; the tests allow 10 times it, as tests/test_policies.py does, plus ROUNDING. (Over
-  300 random cases the largest error was 3% of this tolerance.)
+  here; the tests allow FD_FACTOR = 10 times it, as tests/test_policies.py does, plus
+  ROUNDING. Why 10: the bound's first part is the error of the coarser extrapolation, and
+  the estimate is the finer one, whose h⁴ error is a sixteenth of it, so that part covers
+  the truncation about 15 times over once the h⁴ term leads. Its rounding part assumes ∇J
+  computed to ε·|∇J|, and ∇J here is a sum over up to 258 trajectories, whose rounding is
+  typically √258·ε ≈ 16ε of its size: the factor covers rounding up to about 20ε·|∇J|,
+  the typical case. The worst case (258ε) would need an error analysis of each objective;
+  the measurement below shows how far from the tolerance the errors stay. (Over 300 random
+  cases the largest error was 3% of this tolerance.)
 - QUADRATURE: the integrated correction uses 12-node Gauss–Legendre on [0, 1]. Its error is
   measured on the oracle, not on the estimator under test: the same rule applied to the
   oracle's integrand m(a) = ∇²J(θ(a))·v (Richardson, as FD) misses the exact integral
