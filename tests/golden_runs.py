@@ -96,14 +96,20 @@ def machine(name: str) -> dict[str, Any]:
 
 def run(name: str) -> dict[str, Any]:
     """Train the named run in a scratch folder; its exact columns and θ's SHA-256."""
+    algo, env, settings = RUNS[name]
+    return run_settings(algo, env, settings)
+
+
+def run_settings(algo: str, env: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """Train ``algo`` (a name of hapg.algos.ALGORITHMS) on ``env`` with ``settings`` (which
+    hold ``total_steps``) in a scratch folder; its exact columns and θ's SHA-256."""
     import numpy as np
 
-    import hapg
+    from hapg.algos import ALGORITHMS
 
-    algo, env, settings = RUNS[name]
     settings = dict(settings)
     total = settings.pop("total_steps")
-    cls = {"hapg": hapg.HAPG, "reinforce": hapg.REINFORCE}[algo]
+    cls = ALGORITHMS[algo]
     with tempfile.TemporaryDirectory() as tmp:
         model = cls(env, verbose=0, run_dir=tmp, **settings)
         model.learn(total)

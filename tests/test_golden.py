@@ -10,10 +10,11 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from golden_runs import GOLDEN, RUNS, kernels, mujoco_version, run, uses_mujoco
+from golden_runs import GOLDEN, RUNS, kernels, mujoco_version, run, run_settings, uses_mujoco
 
 
 @pytest.mark.parametrize("name", sorted(RUNS))
@@ -45,7 +46,29 @@ def numpy_avx512_targets() -> list[str]:
     return [t for t in umath.__cpu_dispatch__ if ("AVX512" in t or t == "X86_V4") and found.get(t)]
 
 
-@pytest.mark.parametrize("name", ["cartpole-hapg", "swimmer-reinforce"])
+#: Short runs of every method, beside the golden ones: each method's own ingredients (its
+#: weights, coins, momentum and step rules) with a baseline, centring, both Ψ and a MuJoCo task.
+CPU_CHECKS: dict[str, tuple[str, str, dict[str, Any]]] = {
+    **RUNS,
+    **{
+        f"cartpole-{algo}": (algo, "CartPole", dict(seed=3, workers=0, total_steps=3000))
+        for algo in ("svrpg", "srvrpg", "stormpg", "pagepg", "ismbpg", "hambpg", "harpg", "nharpg")
+    },
+    "swimmer-svrpg-rtg": (
+        "svrpg",
+        "Swimmer-v5",
+        dict(seed=4, workers=0, psi="reward_to_go", total_steps=4000),
+    ),
+    "swimmer-reinforce-rtg-centred": (
+        "reinforce",
+        "Swimmer-v5",
+        dict(seed=5, workers=0, psi="reward_to_go", center_adv=True, batch_size=1000,
+             total_steps=3000),
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(CPU_CHECKS))
 def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name):
     """The same run with numpy's AVX-512 loops turned off gives the same bits.
 
@@ -57,16 +80,18 @@ def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name):
     targets = numpy_avx512_targets()
     if not targets:
         pytest.skip("numpy takes no AVX-512 loop on this CPU: there is no second path to compare")
+    algo, env, settings = CPU_CHECKS[name]
     code = (
         f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-        f"import golden_runs; print(json.dumps(golden_runs.run({name!r})))"
+        "import golden_runs; "
+        f"print(json.dumps(golden_runs.run_settings({algo!r}, {env!r}, {settings!r})))"
     )
-    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(targets)}
+    env_vars = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(targets)}
     done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", code], env=env_vars, capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr
-    assert json.loads(done.stdout.splitlines()[-1]) == run(name)
+    assert json.loads(done.stdout.splitlines()[-1]) == run_settings(algo, env, settings)
 
 
 def test_discount_powers_are_the_c_librarys_pow():
