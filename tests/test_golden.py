@@ -69,7 +69,7 @@ CPU_CHECKS: dict[str, tuple[str, str, dict[str, Any]]] = {
 
 
 @pytest.mark.parametrize("name", sorted(CPU_CHECKS))
-def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name):
+def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name, tmp_path):
     """The same run with numpy's AVX-512 loops turned off gives the same bits.
 
     Some of those loops (exp, log and power) differ from the C library's in their last bits,
@@ -87,9 +87,12 @@ def test_the_bits_do_not_depend_on_numpys_cpu_specific_loops(name):
         f"print(json.dumps(golden_runs.run_settings({algo!r}, {env!r}, {settings!r})))"
     )
     env_vars = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(targets)}
+    # From a scratch folder: `python -c` puts its working folder first on the path, and the
+    # checkout's hapg/ (without the built extension) must not shadow the installed package.
     done = subprocess.run(
-        [sys.executable, "-c", code], env=env_vars, capture_output=True, text=True, timeout=300
-    )
+        [sys.executable, "-c", code], env=env_vars, capture_output=True, text=True, timeout=300,
+        cwd=tmp_path,
+    )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.splitlines()[-1]) == run_settings(algo, env, settings)
 

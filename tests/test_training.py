@@ -281,13 +281,13 @@ def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
     # check below would pass whatever hapg did).
     control = subprocess.run(
         [sys.executable, "-c", "import tensorboardX"], capture_output=True, text=True,
-        env={**os.environ, "PYTHONPATH": path},
+        env={**os.environ, "PYTHONPATH": path}, cwd=tmp_path,
     )  # fmt: skip
     assert control.returncode == 0 and imported.exists(), control.stderr
     imported.unlink()
     done = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True,
-        env={**os.environ, "PYTHONPATH": path},
+        env={**os.environ, "PYTHONPATH": path}, cwd=tmp_path,  # not the checkout's hapg/
     )  # fmt: skip
     assert done.returncode == 0 and done.stdout.strip() == "Tensor", done.stderr
     assert imported.exists()  # the later import did reach the stand-in
