@@ -8,10 +8,10 @@ the linear baseline's fit moved into the core (a Cholesky solve in place of nump
 
 Bits depend on the CPU's kernels (hapg's own FMA kernels on x86-64; matrixmultiply elsewhere)
 but not on numpy's CPU-specific loops (test_golden.py runs them again with numpy's AVX-512
-loops off), and, for a MuJoCo task, on MuJoCo's version. Each file records the kernels, and a MuJoCo run's
-file the versions its bits were found on (the first that wrote it, and any found since to give
-the same bits; a rewrite lists only the version it ran on, since the bits it writes are new);
-the test skips, saying why, on a machine that differs. The cart-pole, hapg's
+loops off), and, for a MuJoCo task, on MuJoCo's version. Each file records the kernels, and a
+MuJoCo run's file the versions its bits were found on (the first that wrote it, and any found
+since to give the same bits; a rewrite lists only the version it ran on, since the bits it
+writes are new); the test skips, saying why, on a machine that differs. The cart-pole, hapg's
 own env, does not depend on MuJoCo, so its runs are checked whatever MuJoCo is installed.
 """
 

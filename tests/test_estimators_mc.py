@@ -207,8 +207,9 @@ def assert_whole_batch_is_the_mean(
     Algorithms, §4.2), and much less for the blocked and pairwise sums used. The tolerance,
     1e-10 of the mean |trajectory term| per coordinate, covers that bound while Σ|row terms| is
     at most 9 times Σ|trajectory terms| (cancellation within 5 rows); measured, over the six
-    tests that call this, the difference is below 4e-15 of it. A defect of the batch's arithmetic moves it by far more:
-    one trajectory of 10⁴ dropped or counted twice moves the mean by about 1e-4 of it.
+    tests that call this, the difference is below 4e-15 of it. A defect of the batch's
+    arithmetic moves it by far more: one trajectory of 10⁴ dropped or counted twice moves the
+    mean by about 1e-4 of it.
     """
     scale = np.abs(samples).mean(axis=0)
     difference = np.abs(whole - samples.mean(axis=0))

@@ -12,7 +12,8 @@ Tolerances and where they come from:
   relative to the norms involved; the tests allow 1e-11 relative to those norms.
 - composition (``hapg_terms`` against separate calls): both sides are sums of the same row
   terms, grouped differently, so they differ by the rounding of summing n rows, at most about
-  (n + 100)·ε times the rows' absolute sum per coordinate (``row_scales``), on each side.
+  (n + 100)·ε times the rows' absolute sum per coordinate (``composition_tolerances``), on
+  each side.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ class ContinuousCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         # Python floats rather than numpy scalars: the same IEEE operations in the same order,
         # at a fraction of numpy's per-scalar cost (this step is a third of a cart-pole run).
         # cos and sin stay numpy's: for float64 they give the C library's bits on every CPU
-        # (checked on AVX2 and AVX-512), unlike numpy's exp, log and power.
+        # (checked with numpy's AVX-512 loops on and off), unlike numpy's exp, log and power.
         action = np.asarray(action, dtype=np.float64).reshape(1)
         force = min(max(float(action[0]), -self.max_force), self.max_force)
         x, x_dot, theta, theta_dot = self.state.tolist()
