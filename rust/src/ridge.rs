@@ -11,27 +11,75 @@
 //! packed panels of `X` from the L1 and L2 caches, so it runs near the core's FMA peak.
 //!
 //! Bits: every entry of `XᵀX` is a sum over the rows in blocks of [`KC`], each block a chain
-//! of fused multiply-adds from zero in increasing row order, added to the entry. The AVX2
-//! kernel and the scalar one (`f64::mul_add`, the same fused operation) make that same
-//! sequence of roundings, so the result does not depend on the CPU's vector width, nor on
-//! anything but the inputs.
+//! of fused multiply-adds from zero in increasing row order, added to the entry. The AVX-512,
+//! AVX2 and scalar kernels (`f64::mul_add`, the same fused operation) make that same sequence
+//! of roundings, whatever their tile's shape, so the result does not depend on the CPU's
+//! vector width, nor on anything but the inputs.
 
-/// Rows of `C` per register tile: two AVX2 vectors.
-const MR: usize = 8;
-/// Columns of `C` per register tile. An 8 × 6 tile is 12 accumulators, which with the two row
-/// vectors and one broadcast column take 15 of the 16 AVX2 registers: more than the 8 chains
-/// two FMA pipes of latency 4 need in flight, so a late load does not stall them. (8 × 4
-/// tiles, exactly 8 chains, ran at 18 GFLOP/s, and 12 × 4, which spills one accumulator, no
-/// faster; `cargo test --release ridge::timing -- --ignored --nocapture`.)
-const NR: usize = 6;
-/// Rows of `X` per packed block: a panel (`KC × MR` values, 16 KiB) stays in L1 while the
-/// kernel sweeps it.
+/// Rows of `X` per packed block: an AVX2 panel (`KC × 8` values, 16 KiB) stays in L1 while
+/// the kernel sweeps it. It fixes the order of the sums (see above), so it is the same for
+/// every kernel.
 pub(crate) const KC: usize = 256;
-/// Rows of `C` per pass over the packed block: the `MC / MR` panels they read (192 KiB) stay
-/// in L2 while every column of `C` goes past them.
+/// Rows of `C` per pass over the packed block: the panels they read (192 KiB) stay in L2
+/// while every column of `C` goes past them. A multiple of every kernel's tile rows and
+/// columns, so that the blocks start on a panel.
 const MC: usize = 96;
 
-/// Whether the AVX2 kernel runs on this CPU.
+/// The register-tile kernels, and the tile shape each keeps in registers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kernel {
+    /// `f64::mul_add` in plain loops, on the AVX2 kernel's tile.
+    Scalar,
+    /// 8 × 6 tiles: 12 accumulators, which with the two row vectors and one broadcast column
+    /// take 15 of the 16 AVX2 registers: more than the 8 chains two FMA pipes of latency 4
+    /// need in flight, so a late load does not stall them. (8 × 4 tiles, exactly 8 chains,
+    /// ran at 18 GFLOP/s, and 12 × 4, which spills one accumulator, no faster; `cargo test
+    /// --release ridge::timing -- --ignored --nocapture`.)
+    Avx2,
+    /// 16 × 12 tiles: 24 accumulators of 8 lanes, two row vectors and a broadcast, 27 of the
+    /// 32 AVX-512 registers. On a CPU with full-width AVX-512 pipes (AMD Zen 5, Intel's
+    /// server cores) each instruction does twice the AVX2 one's work.
+    Avx512,
+}
+
+impl Kernel {
+    /// The widest kernel this CPU runs.
+    fn best() -> Kernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+                return Kernel::Avx512;
+            }
+            if has_fma() {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Scalar
+    }
+
+    /// Every kernel this CPU runs (for the tests, which check that they agree bit for bit).
+    #[cfg(test)]
+    fn available() -> Vec<Kernel> {
+        let best = Kernel::best();
+        [Kernel::Scalar, Kernel::Avx2, Kernel::Avx512]
+            .into_iter()
+            .filter(|k| *k == Kernel::Scalar || *k == Kernel::Avx2 && has_fma() || *k == best)
+            .collect()
+    }
+
+    /// The tile: (rows of `C`, columns of `C`).
+    fn tile(self) -> (usize, usize) {
+        match self {
+            Kernel::Scalar | Kernel::Avx2 => (8, 6),
+            Kernel::Avx512 => (16, 12),
+        }
+    }
+}
+
+/// The largest tile of any kernel, for the tile buffer.
+const TILE_MAX: usize = 16 * 12;
+
+/// Whether the AVX2 kernel runs on this CPU (the Cholesky's own loops are compiled for it too).
 fn has_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -56,12 +104,12 @@ pub(crate) fn syrk_upper(
     subtract: bool,
     fill_row: impl FnMut(usize, &mut [f64]),
 ) {
-    syrk_upper_with(has_fma(), c, ldc, n, rows, subtract, fill_row);
+    syrk_upper_with(Kernel::best(), c, ldc, n, rows, subtract, fill_row);
 }
 
-/// [`syrk_upper`] with the AVX2 kernel (`simd`, which the CPU must support) or the scalar one.
+/// [`syrk_upper`] with the given kernel, which the CPU must support.
 fn syrk_upper_with(
-    simd: bool,
+    kernel: Kernel,
     c: &mut [f64],
     ldc: usize,
     n: usize,
@@ -70,8 +118,8 @@ fn syrk_upper_with(
     mut fill_row: impl FnMut(usize, &mut [f64]),
 ) {
     assert!(
-        !simd || has_fma(),
-        "syrk: the AVX2 kernel needs AVX2 and FMA"
+        kernel == Kernel::Scalar || kernel == Kernel::Avx2 && has_fma() || kernel == Kernel::best(),
+        "syrk: this CPU does not run the {kernel:?} kernel"
     );
     assert!(
         ldc >= n && (n == 0 || c.len() >= (n - 1) * ldc + n),
@@ -80,62 +128,68 @@ fn syrk_upper_with(
     if n == 0 || rows == 0 {
         return;
     }
-    // X's rows are packed twice per block: in panels of MR columns for the tiles' rows and
-    // of NR columns for their columns. Panel p of width W holds X[k0 + k, p·W + r] at
+    let (mr, nr) = kernel.tile();
+    // X's rows are packed twice per block: in panels of mr columns for the tiles' rows and
+    // of nr columns for their columns. Panel p of width W holds X[k0 + k, p·W + r] at
     // (p·kc + k)·W + r, with zeros past column n.
-    let width = n.div_ceil(MR) * MR;
-    let width_b = n.div_ceil(NR) * NR;
+    let width = n.div_ceil(mr) * mr;
+    let width_b = n.div_ceil(nr) * nr;
     let block_rows = KC.min(rows);
     let mut packed_a = vec![0.0; width * block_rows];
     let mut packed_b = vec![0.0; width_b * block_rows];
     let mut row = vec![0.0; width.max(width_b)]; // past n: zeros, the padding
-    let mut tile = [0.0; MR * NR];
+    let mut tile = [0.0; TILE_MAX];
+    let tile = &mut tile[..mr * nr];
     for k0 in (0..rows).step_by(KC) {
         let kc = KC.min(rows - k0);
         for k in 0..kc {
             fill_row(k0 + k, &mut row[..n]);
-            for (p, values) in row[..width].chunks_exact(MR).enumerate() {
-                packed_a[(p * kc + k) * MR..][..MR].copy_from_slice(values);
+            for (p, values) in row[..width].chunks_exact(mr).enumerate() {
+                packed_a[(p * kc + k) * mr..][..mr].copy_from_slice(values);
             }
-            for (p, values) in row[..width_b].chunks_exact(NR).enumerate() {
-                packed_b[(p * kc + k) * NR..][..NR].copy_from_slice(values);
+            for (p, values) in row[..width_b].chunks_exact(nr).enumerate() {
+                packed_b[(p * kc + k) * nr..][..nr].copy_from_slice(values);
             }
         }
         for i_block in (0..n).step_by(MC) {
             let i_end = (i_block + MC).min(n);
             // Column tiles with an entry on or above the diagonal for some row of the block.
-            for j0 in (i_block / NR * NR..n).step_by(NR) {
-                let b = &packed_b[(j0 / NR) * kc * NR..][..kc * NR];
-                for i0 in (i_block..i_end.min(j0 + NR)).step_by(MR) {
-                    let a = &packed_a[(i0 / MR) * kc * MR..][..kc * MR];
-                    if simd {
+            for j0 in (i_block / nr * nr..n).step_by(nr) {
+                let b = &packed_b[(j0 / nr) * kc * nr..][..kc * nr];
+                for i0 in (i_block..i_end.min(j0 + nr)).step_by(mr) {
+                    let a = &packed_a[(i0 / mr) * kc * mr..][..kc * mr];
+                    match kernel {
+                        Kernel::Scalar => scalar_kernel(kc, mr, nr, a, b, tile),
+                        // SAFETY: the assertion above checked that the CPU runs the kernel;
+                        // `a`, `b` and `tile` hold kc·mr, kc·nr and mr·nr values.
                         #[cfg(target_arch = "x86_64")]
-                        // SAFETY: AVX2 and FMA were checked; `a` and `b` hold kc·MR and kc·NR
-                        // values.
-                        unsafe {
-                            avx2::kernel(kc, a, b, &mut tile)
-                        };
-                    } else {
-                        scalar_kernel(kc, a, b, &mut tile);
+                        Kernel::Avx2 => unsafe { avx2::kernel(kc, a, b, tile) },
+                        #[cfg(target_arch = "x86_64")]
+                        Kernel::Avx512 => unsafe { avx512::kernel(kc, a, b, tile) },
+                        #[cfg(not(target_arch = "x86_64"))]
+                        _ => unreachable!("only the scalar kernel exists off x86-64"),
                     }
-                    add_tile(c, ldc, n, i0, j0, &tile, subtract);
+                    add_tile(c, ldc, n, i0, j0, mr, tile, subtract);
                 }
             }
         }
     }
 }
 
-/// Adds (or subtracts) a tile's entries on or above the diagonal and inside `n × n` to `C`.
+/// Adds (or subtracts) a tile's entries on or above the diagonal and inside `n × n` to `C`;
+/// the tile is column-major with `mr` rows.
+#[allow(clippy::too_many_arguments)]
 fn add_tile(
     c: &mut [f64],
     ldc: usize,
     n: usize,
     i0: usize,
     j0: usize,
-    tile: &[f64; MR * NR],
+    mr: usize,
+    tile: &[f64],
     subtract: bool,
 ) {
-    for (j, sums) in tile.chunks_exact(MR).enumerate() {
+    for (j, sums) in tile.chunks_exact(mr).enumerate() {
         let col = j0 + j;
         if col >= n {
             break;
@@ -149,11 +203,12 @@ fn add_tile(
 }
 
 /// The register tile without SIMD, for CPUs without AVX2 and FMA: the same fused chain.
-fn scalar_kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64; MR * NR]) {
+/// `tile[j·mr + i] = Σ_k a[k·mr + i] · b[k·nr + j]`.
+fn scalar_kernel(kc: usize, mr: usize, nr: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
     tile.fill(0.0);
     for k in 0..kc {
-        let (a_k, b_k) = (&a[k * MR..][..MR], &b[k * NR..][..NR]);
-        for (sums, b_kj) in tile.chunks_exact_mut(MR).zip(b_k) {
+        let (a_k, b_k) = (&a[k * mr..][..mr], &b[k * nr..][..nr]);
+        for (sums, b_kj) in tile.chunks_exact_mut(mr).zip(b_k) {
             for (s, a_ki) in sums.iter_mut().zip(a_k) {
                 *s = a_ki.mul_add(*b_kj, *s);
             }
@@ -163,16 +218,18 @@ fn scalar_kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64; MR * NR]) {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{MR, NR};
     use std::arch::x86_64::*;
+
+    const MR: usize = 8;
+    const NR: usize = 6;
 
     /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·NR + j]`: an 8 × 6 tile in 12 registers.
     ///
     /// # Safety
     /// The CPU must support AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64; MR * NR]) {
-        assert!(a.len() >= kc * MR && b.len() >= kc * NR);
+    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
+        assert!(a.len() >= kc * MR && b.len() >= kc * NR && tile.len() >= MR * NR);
         let (a, b) = (a.as_ptr(), b.as_ptr());
         let mut acc = [[_mm256_setzero_pd(); 2]; NR];
         for k in 0..kc {
@@ -188,6 +245,39 @@ mod avx2 {
         for (j, sums) in acc.iter().enumerate() {
             _mm256_storeu_pd(out.add(j * MR), sums[0]);
             _mm256_storeu_pd(out.add(j * MR + 4), sums[1]);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    const MR: usize = 16;
+    const NR: usize = 12;
+
+    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·NR + j]`: a 16 × 12 tile in 24 registers.
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512F and FMA.
+    #[target_feature(enable = "avx512f,fma")]
+    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
+        assert!(a.len() >= kc * MR && b.len() >= kc * NR && tile.len() >= MR * NR);
+        let (a, b) = (a.as_ptr(), b.as_ptr());
+        let mut acc = [[_mm512_setzero_pd(); 2]; NR];
+        for k in 0..kc {
+            let a0 = _mm512_loadu_pd(a.add(k * MR));
+            let a1 = _mm512_loadu_pd(a.add(k * MR + 8));
+            for (j, sums) in acc.iter_mut().enumerate() {
+                let b_kj = _mm512_set1_pd(*b.add(k * NR + j));
+                sums[0] = _mm512_fmadd_pd(a0, b_kj, sums[0]);
+                sums[1] = _mm512_fmadd_pd(a1, b_kj, sums[1]);
+            }
+        }
+        let out = tile.as_mut_ptr();
+        for (j, sums) in acc.iter().enumerate() {
+            _mm512_storeu_pd(out.add(j * MR), sums[0]);
+            _mm512_storeu_pd(out.add(j * MR + 8), sums[1]);
         }
     }
 }
@@ -365,7 +455,7 @@ mod tests {
     }
 
     #[test]
-    fn syrk_has_the_bits_of_its_definition_on_both_kernels() {
+    fn syrk_has_the_bits_of_its_definition_on_every_kernel() {
         for &(n, rows) in &[
             (1, 1),
             (3, 2),
@@ -374,6 +464,7 @@ mod tests {
             (13, 257),
             (37, 513),
             (100, 40),
+            (203, 260),
         ] {
             let x = values(rows * n, (n * 1000 + rows) as u64);
             let ldc = n + 3;
@@ -381,10 +472,9 @@ mod tests {
                 let start = values(ldc * n, 7);
                 let mut expected = start.clone();
                 reference(&mut expected, ldc, n, &x, rows, subtract);
-                let kernels: &[bool] = if has_fma() { &[false, true] } else { &[false] };
-                for &simd in kernels {
+                for kernel in Kernel::available() {
                     let mut c = start.clone();
-                    syrk_upper_with(simd, &mut c, ldc, n, rows, subtract, |k, row| {
+                    syrk_upper_with(kernel, &mut c, ldc, n, rows, subtract, |k, row| {
                         row.copy_from_slice(&x[k * n..(k + 1) * n])
                     });
                     // Every entry: the upper triangle as defined, the rest untouched.
@@ -392,7 +482,7 @@ mod tests {
                         assert_eq!(
                             got.to_bits(),
                             want.to_bits(),
-                            "n={n} rows={rows} simd={simd} entry {i}"
+                            "n={n} rows={rows} {kernel:?} entry {i}"
                         );
                     }
                 }
@@ -498,8 +588,8 @@ mod timing {
     use super::*;
     use std::time::Instant;
 
-    /// `cargo test --release ridge::timing -- --ignored --nocapture`: the SYRK and the
-    /// Cholesky on the Humanoid baseline's shapes.
+    /// `cargo test --release ridge::timing -- --ignored --nocapture`: the SYRK on every kernel
+    /// this CPU runs, in alternation, and the Cholesky, on the Humanoid baseline's shapes.
     #[test]
     #[ignore]
     fn time_parts() {
@@ -508,14 +598,26 @@ mod timing {
             .map(|i| ((i * 7919) % 1000) as f64 / 1000.0)
             .collect();
         let mut c = vec![0.0; n * n];
-        for _ in 0..3 {
-            let t = Instant::now();
-            syrk_upper(&mut c, n, n, rows, false, |k, row| {
-                row.copy_from_slice(&x[k * n..(k + 1) * n])
-            });
-            let s = t.elapsed().as_secs_f64();
+        let kernels: Vec<Kernel> = Kernel::available()
+            .into_iter()
+            .filter(|k| *k != Kernel::Scalar)
+            .collect();
+        let mut times = vec![Vec::new(); kernels.len()];
+        for _ in 0..7 {
+            for (kernel, seconds) in kernels.iter().zip(times.iter_mut()) {
+                c.fill(0.0);
+                let t = Instant::now();
+                syrk_upper_with(*kernel, &mut c, n, n, rows, false, |k, row| {
+                    row.copy_from_slice(&x[k * n..(k + 1) * n])
+                });
+                seconds.push(t.elapsed().as_secs_f64());
+            }
+        }
+        for (kernel, seconds) in kernels.iter().zip(times.iter_mut()) {
+            seconds.sort_by(f64::total_cmp);
+            let s = seconds[seconds.len() / 2];
             println!(
-                "syrk {n}x{rows}: {:.1} ms, {:.1} GFLOP/s",
+                "syrk {n}x{rows}, {kernel:?}: median {:.1} ms, {:.1} GFLOP/s",
                 s * 1e3,
                 (n * n * rows) as f64 / s / 1e9
             );
