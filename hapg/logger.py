@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -39,7 +40,7 @@ class Logger:
         self._csv_file: TextIO | None = None
         self._csv: csv.DictWriter[str] | None = None
         self._csv_keys: list[str] | None = None
-        self._tensorboard: Any = None
+        self._tensorboard: _TensorBoard | None = None
         self._tensorboard_flushed = 0.0
         self._tensorboard_pending: list[tuple[int, dict[str, float]]] = []
         if folder is None:
@@ -96,25 +97,22 @@ class Logger:
     def write_pending(self) -> None:
         """Write the TensorBoard events that :meth:`dump` queued.
 
-        A dump queues its own events and writes any older ones: tensorboardX's add_scalar
-        takes about 0.1 ms (98 µs here by ``python -c "import tempfile, timeit, tensorboardX;
-        w = tensorboardX.SummaryWriter(tempfile.mkdtemp()); print(timeit.timeit(lambda:
-        w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a dozen keys cost more than
-        a millisecond per iteration, and the training loop calls this while the sampler waits
-        for its last worker, when a core is idle. With fewer than two workers that moment never
-        comes, and each dump writes the iteration before it. :meth:`close` writes what is left.
+        A dump queues its own events and writes any older ones: writing costs a fraction of a
+        millisecond per iteration (see :class:`_TensorBoard`), and the training loop calls this
+        while the sampler waits for its last worker, when a core is idle. With fewer than two
+        workers that moment never comes, and each dump writes the iteration before it.
+        :meth:`close` writes what is left.
         """
         if self._tensorboard is None:
             return
         for step, scalars in self._tensorboard_pending:
-            for key, value in scalars.items():
-                self._tensorboard.add_scalar(key, value, step)
+            self._tensorboard.add_scalars(step, scalars)
         self._tensorboard_pending = []
         # tensorboardX's flush fsyncs the event file (record_writer.py), which every iteration
         # would pay while the workers wait. Every few seconds is as fresh as TensorBoard's own
         # reload interval.
         if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
-            self._tensorboard.flush()
+            self._tensorboard.writer.flush()
             self._tensorboard_flushed = time.monotonic()
 
     def close(self) -> None:
@@ -124,7 +122,7 @@ class Logger:
             self._csv_file = None
         if self._tensorboard is not None:
             self.write_pending()
-            self._tensorboard.close()
+            self._tensorboard.writer.close()
             self._tensorboard = None
 
 
@@ -152,6 +150,32 @@ def _format_value(value: Any) -> str:
     return str(value)
 
 
+@dataclass
+class _TensorBoard:
+    """A TensorBoard SummaryWriter (tensorboardX's, or PyTorch's) and the Summary protocol
+    buffer of its package.
+
+    An iteration's scalars go into one event, a Summary with a value per key, as TensorFlow's
+    merged summaries are written; TensorBoard reads each value by its tag, as from an event of
+    its own. ``add_scalar`` would write an event per key, each through tensorboardX's
+    multiprocessing queue to its writer thread: 98 µs a key here (``python -c "import tempfile,
+    timeit, tensorboardX; w = tensorboardX.SummaryWriter(tempfile.mkdtemp());
+    print(timeit.timeit(lambda: w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a
+    dozen keys took more than a millisecond per iteration, on the critical path of a run with
+    ``workers=0``. One event of 14 scalars takes about 0.1 ms.
+    """
+
+    writer: Any
+    summary: Any  # the Summary message class
+
+    def add_scalars(self, step: int, scalars: dict[str, float]) -> None:
+        """One event at ``step`` with every scalar of ``scalars``."""
+        if not scalars:
+            return
+        values = [self.summary.Value(tag=k, simple_value=float(v)) for k, v in scalars.items()]
+        self.writer.file_writer.add_summary(self.summary(value=values), step)
+
+
 def _import_tensorboardx_writer() -> Any:
     """tensorboardX's SummaryWriter, imported without importing PyTorch.
 
@@ -173,8 +197,8 @@ def _import_tensorboardx_writer() -> Any:
     return SummaryWriter
 
 
-def _tensorboard_writer(folder: Path) -> Any:
-    """A SummaryWriter if tensorboardX, or TensorBoard with PyTorch, is installed; else None."""
+def _tensorboard_writer(folder: Path) -> _TensorBoard | None:
+    """A writer if tensorboardX, or TensorBoard with PyTorch, is installed; else None."""
     import importlib
     import importlib.util
 
@@ -184,9 +208,11 @@ def _tensorboard_writer(folder: Path) -> Any:
         return None  # checked first, so that no run pays for importing torch in vain
     try:
         writer_class = _import_tensorboardx_writer()
+        from tensorboardX.proto.summary_pb2 import Summary
     except ImportError:
         try:
             writer_class = importlib.import_module("torch.utils.tensorboard").SummaryWriter
+            Summary = importlib.import_module("tensorboard.compat.proto.summary_pb2").Summary
         except ImportError:
             return None
-    return writer_class(log_dir=str(folder / "tensorboard"))
+    return _TensorBoard(writer_class(log_dir=str(folder / "tensorboard")), Summary)

@@ -270,7 +270,7 @@ def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
         "import sys, pathlib\n"
         "from hapg.logger import _tensorboard_writer\n"
         f"w = _tensorboard_writer(pathlib.Path({str(tmp_path)!r}))\n"
-        "w.add_scalar('a', 1.0, 0); w.close()\n"
+        "w.add_scalars(0, {'a': 1.0}); w.writer.close()\n"
         "assert 'torch' not in sys.modules, 'torch is in sys.modules'\n"
         f"assert not pathlib.Path({str(imported)!r}).exists(), 'torch was imported'\n"
         "import torch\n"
