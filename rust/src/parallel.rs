@@ -105,7 +105,11 @@ fn run_tasks<T: Send>(n_tasks: usize, run: impl Fn(usize) -> T + Sync) -> Vec<T>
         return (0..n_tasks).into_par_iter().map(&run).collect();
     }
     match pool() {
-        Some(pool) => {
+        // One thread: the caller runs the tasks itself. Handing them to the pool's one thread
+        // would cost a wake-up and a sleep of two threads per call, for no parallelism: 30 %
+        // of the CPU time of back-to-back 500-row `importance_terms` calls on the Reacher net
+        // went to the kernel's futex paths under `perf record`. A study job runs so.
+        Some(pool) if pool.current_num_threads() > 1 => {
             let next = AtomicUsize::new(0);
             let slots: Vec<Mutex<Option<T>>> = (0..n_tasks).map(|_| Mutex::new(None)).collect();
             pool.broadcast(|_| loop {
