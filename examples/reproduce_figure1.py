@@ -10,7 +10,7 @@ random policy, as in the paper. It has not been run in full: scaled from the qui
 run times (docs/study-protocol.md gives them per task) it takes about 13 hours on 2 cores,
 most of it Humanoid and HumanoidStandup. ``--quick`` runs 3 seeds, the full budget on the
 cart-pole, Swimmer and Reacher, and shorter runs on Walker2d, Humanoid and HumanoidStandup:
-43 minutes on 2 cores, as measured for docs/results.md.
+22 minutes on a 2-core Zen 5 VM and 43 on a Zen 3 one, as measured for docs/results.md.
 
 Re-running the same command skips finished runs and resumes interrupted ones. The figures and
 tables go to OUT/report (``hapg plot OUT`` makes them again). ``--backend ray`` runs each job
