@@ -162,7 +162,7 @@ class _TensorBoard:
     timeit, tensorboardX; w = tensorboardX.SummaryWriter(tempfile.mkdtemp());
     print(timeit.timeit(lambda: w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a
     dozen keys took more than a millisecond per iteration, on the critical path of a run with
-    ``workers=0``. One event of 14 scalars takes about 0.1 ms.
+    ``workers=0``. One event of 14 scalars takes about 0.17 ms, its writer thread included.
     """
 
     writer: Any
