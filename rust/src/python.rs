@@ -650,21 +650,32 @@ impl GaussianStepper {
             .try_borrow(py)
             .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
         let d = self.obs_dim;
-        let action = with_f64!("obs", obs, |o| {
-            if o.shape != [d] {
-                return Err(PyValueError::new_err(format!(
-                    "obs: expected one observation of shape ({d},), got {:?}",
-                    o.shape
-                )));
-            }
-            let action = self.rng.draw(py, |uniform| {
-                policy
-                    .policy
-                    .sample(&policy.theta, &o.data, &[1, d], uniform)
-            })??;
-            self.obs.extend_from_slice(&o.data);
-            action
+        let (array, shape) = array_arg::<f64>("obs", "float64", obs)?;
+        if shape != [d] {
+            return Err(PyValueError::new_err(format!(
+                "obs: expected one observation of shape ({d},), got {shape:?}"
+            )));
+        }
+        // The observation is copied at once, with the GIL held, so it skips rust-numpy's
+        // borrow tracking (a lookup in a table shared by every extension, twice a step).
+        let start = self.obs.len();
+        // SAFETY: the slice is read with the GIL held and copied before anything else runs,
+        // and hapg holds no mutable borrow of an observation.
+        match unsafe { array.as_slice() } {
+            Ok(values) => self.obs.extend_from_slice(values),
+            Err(_) => self.obs.extend(array.to_owned_array().iter().copied()), // not contiguous
+        }
+        let kept = &self.obs[start..];
+        let drawn = self.rng.draw(py, |uniform| {
+            policy.policy.sample(&policy.theta, kept, &[1, d], uniform)
         });
+        let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
+            Ok(action) => action,
+            Err(e) => {
+                self.obs.truncate(start); // nothing is kept for a refused observation
+                return Err(e);
+            }
+        };
         let clipped: Vec<f64> = action
             .iter()
             .zip(self.low.iter().zip(&self.high))
