@@ -7,10 +7,10 @@ Run (from the repository root)::
     python benchmarks/bench_study_overhead.py --workers 0 --windows early
 
 A study (``hapg compare``) runs each job with ``workers=0``, one job per core, and the core's
-math on one thread. This measures such jobs: each method of the family with its ``default`` preset on each Table 1 task, for a
-window of two of HAPG's epochs (2·(N + (p − 1)·B) probes) or four REINFORCE batches, whichever
-is longer (20,000 probes on every task),
-into a temporary run folder (progress.csv and checkpoints, as in a study).
+math on one thread. This measures such jobs: each method of the family with its ``default``
+preset on each Table 1 task, for a window of two of HAPG's epochs (2·(N + (p − 1)·B) probes)
+or four REINFORCE batches, whichever is longer (20,000 probes on every task), into a
+temporary run folder (progress.csv and checkpoints, as in a study).
 
 * **early**: from the random initial policy, whose episodes end after a few dozen steps on the
   tasks that end episodes early (the cart-pole, Walker2d, Humanoid).
@@ -149,7 +149,7 @@ def main() -> None:
     tasks, methods = args.tasks.split(","), args.methods.split(",")
     workers = [int(w) for w in args.workers.split(",")]
     windows = args.windows.split(",")
-    hapg.set_num_threads(1)  # as hapg compare runs each job (compare.run_job): one core a job
+    hapg.set_num_threads(1)  # as hapg compare runs each job (compare._run_job): one core a job
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"hapg {hapg.__version__}")  # fmt: skip
     print(f"# load average before: {os.getloadavg()[0]:.2f}", flush=True)

@@ -162,7 +162,13 @@ class _TensorBoard:
     timeit, tensorboardX; w = tensorboardX.SummaryWriter(tempfile.mkdtemp());
     print(timeit.timeit(lambda: w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a
     dozen keys took more than a millisecond per iteration, on the critical path of a run with
-    ``workers=0``. One event of 14 scalars takes about 0.17 ms, its writer thread included.
+    ``workers=0``. One event of 14 scalars, its writer thread included, took 0.07-0.17 ms
+    against 0.63-1.37 ms for 14 ``add_scalar`` calls, in runs at different times of
+    ``python -c "import pathlib, tempfile, time; from hapg.logger import _tensorboard_writer;
+    w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s = {f'k{i}': 1.0 for i in
+    range(14)}; t = time.perf_counter(); [w.add_scalars(i, s) for i in range(300)];
+    w.writer.close(); print((time.perf_counter() - t) / 300)"`` (and the same with
+    ``[w.writer.add_scalar(k, v, i) for i in range(300) for k, v in s.items()]``).
     """
 
     writer: Any

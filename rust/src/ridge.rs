@@ -57,13 +57,21 @@ impl Kernel {
         Kernel::Scalar
     }
 
+    /// Whether this CPU runs the kernel.
+    fn runs_here(self) -> bool {
+        match self {
+            Kernel::Scalar => true,
+            Kernel::Avx2 => has_fma(),
+            Kernel::Avx512 => Kernel::best() == Kernel::Avx512,
+        }
+    }
+
     /// Every kernel this CPU runs (for the tests, which check that they agree bit for bit).
     #[cfg(test)]
     fn available() -> Vec<Kernel> {
-        let best = Kernel::best();
         [Kernel::Scalar, Kernel::Avx2, Kernel::Avx512]
             .into_iter()
-            .filter(|k| *k == Kernel::Scalar || *k == Kernel::Avx2 && has_fma() || *k == best)
+            .filter(|k| k.runs_here())
             .collect()
     }
 
@@ -118,7 +126,7 @@ fn syrk_upper_with(
     mut fill_row: impl FnMut(usize, &mut [f64]),
 ) {
     assert!(
-        kernel == Kernel::Scalar || kernel == Kernel::Avx2 && has_fma() || kernel == Kernel::best(),
+        kernel.runs_here(),
         "syrk: this CPU does not run the {kernel:?} kernel"
     );
     assert!(
