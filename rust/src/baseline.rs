@@ -12,6 +12,7 @@
 use crate::batch::check_lengths;
 use crate::error::{check_finite, Error, Result};
 use crate::ridge::{cholesky_solve, cholesky_upper, syrk_upper};
+use crate::scratch::Scratch;
 
 /// The steps of a batch the baseline reads: `n` observations of `obs_dim` values (row-major)
 /// and each one's step index `h` within its trajectory.
@@ -158,7 +159,7 @@ fn fit_primal(
     f: usize,
     regs: impl Iterator<Item = f64>,
 ) -> Option<Vec<f64>> {
-    let mut gram = vec![0.0; f * f];
+    let mut gram = Scratch::zeros(f * f);
     let mut rhs = vec![0.0; f];
     syrk_upper(&mut gram, f, f, steps.len(), false, |k, row| {
         steps.features_into(k, row);
@@ -182,8 +183,9 @@ fn fit_dual(
     // are made in tiles and transposed tile by tile (a row-by-row scatter misses the cache on
     // every write).
     const TILE: usize = 32;
-    let mut phi_t = vec![0.0; f * n];
-    let mut tile = vec![0.0; TILE * f];
+    // Every entry of both is set before it is read.
+    let mut phi_t = Scratch::unset(f * n);
+    let mut tile = Scratch::unset(TILE * f);
     for k0 in (0..n).step_by(TILE) {
         let rows = TILE.min(n - k0);
         for (k, row) in tile.chunks_exact_mut(f).take(rows).enumerate() {
@@ -195,7 +197,7 @@ fn fit_dual(
             }
         }
     }
-    let mut kernel = vec![0.0; n * n];
+    let mut kernel = Scratch::zeros(n * n);
     syrk_upper(&mut kernel, n, n, f, false, |j, out| {
         out.copy_from_slice(&phi_t[j * n..][..n]);
     });
@@ -215,7 +217,8 @@ fn solve_regularized(
     weights: impl Fn(Vec<f64>) -> Vec<f64>,
 ) -> Option<Vec<f64>> {
     for reg in regs {
-        let mut system = a.to_vec();
+        let mut system = Scratch::unset(m * m);
+        system.copy_from_slice(&a[..m * m]);
         for i in 0..m {
             system[i + i * m] += reg;
         }
@@ -333,6 +336,41 @@ mod tests {
             norm(&diff),
             norm(&primal)
         );
+    }
+
+    #[test]
+    fn a_fit_does_not_depend_on_what_its_reused_buffers_held() {
+        // The fit takes its buffers from the thread's spares (crate::scratch). Fill every
+        // spare with NaN, of many sizes, and both forms must give the bits of a fit that
+        // found none.
+        let d = 20;
+        let f = feature_count(d);
+        for n in [12, 40, 300] {
+            let obs = values(n * d, 3);
+            let step_index: Vec<i64> = (0..n as i64).map(|h| h % 50).collect();
+            let steps = steps_of(&obs, d, &step_index);
+            let targets = values(n, 4);
+            let run = || {
+                let regs = || [1e-5, 1e-4].into_iter();
+                (
+                    fit_primal(&steps, &targets, f, regs()).unwrap(),
+                    fit_dual(&steps, &targets, f, regs()).unwrap(),
+                )
+            };
+            let fresh = run();
+            let stale: Vec<Scratch> = (0..crate::scratch::SPARES)
+                .map(|i| {
+                    let mut buffer = Scratch::unset(1 << (i % 18));
+                    buffer.fill(f64::NAN);
+                    buffer
+                })
+                .collect();
+            drop(stale);
+            let again = run();
+            let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fresh.0), bits(&again.0), "n = {n}: primal");
+            assert_eq!(bits(&fresh.1), bits(&again.1), "n = {n}: dual");
+        }
     }
 
     #[test]

@@ -13,9 +13,10 @@
 //! Every public method checks its input and returns [`Error`] instead of panicking.
 
 use crate::error::{check_finite, shape_str, Error, Result};
-use crate::mlp::{Mlp, ReverseWeights, Scratch, ValueSink};
+use crate::mlp::{Mlp, ReverseWeights, ValueSink};
 use crate::parallel::{fold_chunks, fold_items, map_chunks, sum_over_chunks};
 use crate::policy::{Categorical, Gaussian, Head};
+use crate::scratch::Scratch;
 use std::ops::Range;
 
 /// A parameter vector in θ's layout, checked once to be finite, so that calls with a stored θ

@@ -54,9 +54,10 @@
 
 use crate::batch::{add_into, check_lengths, trajectory_starts, Params, Policy};
 use crate::error::{Error, Result};
-use crate::mlp::{ReverseWeights, Scratch, Tanh};
+use crate::mlp::{ReverseWeights, Tanh};
 use crate::parallel::{fold_items, map_tasks, split_even, CHUNK, MAX_GROUPS};
 use crate::policy::Head;
+use crate::scratch::Scratch;
 use std::ops::Range;
 
 /// Rows up to which consecutive whole trajectories share a block.

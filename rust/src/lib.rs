@@ -9,6 +9,7 @@
 //! - [`baseline`]: the linear feature baseline's features, ridge fit and predictions, and Ψ's
 //!   discounted sums;
 //! - `ridge`: the baseline fit's packed SYRK and blocked Cholesky;
+//! - `scratch`: per-thread buffers that calls reuse;
 //! - [`parallel`]: the thread pool and the fixed chunking that keeps results bitwise stable.
 #![deny(missing_docs)]
 
@@ -24,6 +25,7 @@ pub mod policy;
 #[cfg(feature = "python")]
 mod python;
 mod ridge;
+mod scratch;
 #[cfg(test)]
 mod test_values;
 

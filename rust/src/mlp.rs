@@ -14,7 +14,7 @@
 use crate::activation::{tanh_fma_in_place, tanh_in_place};
 use crate::error::{Error, Result};
 use crate::gemm::{gemm, gemm_add_bt, view, view_t, Output, View, FEW};
-use std::cell::RefCell;
+use crate::scratch::Scratch;
 use std::ops::{Deref, DerefMut};
 
 /// Where one layer's parameters sit in θ.
@@ -369,75 +369,6 @@ impl ReverseWeights<'_> {
     }
 }
 
-/// A chunk's buffer from a per-thread list of spares, so that the chunks of a batched call
-/// reuse the same few buffers instead of each asking for zeroed memory: zeroing them was 5 % of
-/// a Walker2d-net `hapg_terms` under `perf record` of `benchmarks/time_terms.py`, before the
-/// list existed. A dropped buffer goes back to its thread's list.
-pub struct Scratch(Vec<f64>);
-
-/// Spares kept per thread; a dual pass holds about two per layer at once, and the importance
-/// weights' call one per layer for each chunk of a block (see `importance.rs`) besides.
-const SPARES: usize = 32;
-
-thread_local! {
-    static SPARE: RefCell<Vec<Vec<f64>>> = const { RefCell::new(Vec::new()) };
-}
-
-impl Scratch {
-    /// `len` values left from earlier use: only for outputs that are then set entry by entry.
-    pub fn unset(len: usize) -> Self {
-        let spare = SPARE.with(|list| {
-            let mut list = list.borrow_mut();
-            // The smallest spare that is large enough, so that each size keeps its buffers.
-            let best = (0..list.len())
-                .filter(|&i| list[i].capacity() >= len)
-                .min_by_key(|&i| list[i].capacity());
-            best.map(|i| list.swap_remove(i))
-        });
-        match spare {
-            Some(mut values) => {
-                // Within the capacity: no reallocation, and zeros only past the old length.
-                values.resize(len, 0.0);
-                Scratch(values)
-            }
-            None => Scratch(vec![0.0; len]),
-        }
-    }
-
-    /// `len` zeros.
-    pub fn zeros(len: usize) -> Self {
-        let mut buffer = Self::unset(len);
-        buffer.0.fill(0.0);
-        buffer
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let values = std::mem::take(&mut self.0);
-        // `try_with`: a thread that is exiting has no list left to give back to.
-        let _ = SPARE.try_with(|list| {
-            let mut list = list.borrow_mut();
-            if list.len() < SPARES {
-                list.push(values);
-            }
-        });
-    }
-}
-
-impl Deref for Scratch {
-    type Target = [f64];
-    fn deref(&self) -> &[f64] {
-        &self.0
-    }
-}
-
-impl DerefMut for Scratch {
-    fn deref_mut(&mut self) -> &mut [f64] {
-        &mut self.0
-    }
-}
-
 /// Where the dual reverse pass adds the value gradient of the chunk's columns `cols`.
 pub struct ValueSink<'a> {
     /// Chunk-local columns (samples) whose gradient goes here.
@@ -579,7 +510,7 @@ mod tests {
             };
             let fresh = run();
             // Fill this thread's list of spares with NaN buffers of every size.
-            let stale: Vec<Scratch> = (0..SPARES)
+            let stale: Vec<Scratch> = (0..crate::scratch::SPARES)
                 .map(|i| {
                     let mut buffer = Scratch::unset(16 * (i + 1) * n);
                     buffer.fill(f64::NAN);

@@ -16,6 +16,8 @@
 //! of roundings, whatever their tile's shape, so the result does not depend on the CPU's
 //! vector width, nor on anything but the inputs.
 
+use crate::scratch::Scratch;
+
 /// Rows of `X` per packed block: an AVX2 panel (`KC × 8` values, 16 KiB) stays in L1 while
 /// the kernel sweeps it. It fixes the order of the sums (see above), so it is the same for
 /// every kernel.
@@ -143,9 +145,10 @@ fn syrk_upper_with(
     let width = n.div_ceil(mr) * mr;
     let width_b = n.div_ceil(nr) * nr;
     let block_rows = KC.min(rows);
-    let mut packed_a = vec![0.0; width * block_rows];
-    let mut packed_b = vec![0.0; width_b * block_rows];
-    let mut row = vec![0.0; width.max(width_b)]; // past n: zeros, the padding
+    // Every packed entry that a kernel reads is set first, in the block that reads it.
+    let mut packed_a = Scratch::unset(width * block_rows);
+    let mut packed_b = Scratch::unset(width_b * block_rows);
+    let mut row = Scratch::zeros(width.max(width_b)); // past n: zeros, the padding
     let mut tile = [0.0; TILE_MAX];
     let tile = &mut tile[..mr * nr];
     for k0 in (0..rows).step_by(KC) {
