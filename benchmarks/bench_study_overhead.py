@@ -25,35 +25,96 @@ end of the first iteration to the end of the window (start-up and imports exclud
 ``workers=0`` that is the main process's own time in env.step and env.reset.
 
 Every task and method with ``--workers 0`` took about 25 minutes on 2 cores, in the pieces that
-made benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the rest per probe (what a faster hapg could
-remove), and the wall time of the window. Where a method's ``default`` preset stops the run
-before half the window is done (the family's defaults were tuned on the cart-pole and carried
-over; an importance log-weight past ``max_log_weight`` stops most of them), the window is run
-again with the step size divided by 100, and the row says so: an iteration's work does not
+made benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the
+rest per probe (what a faster hapg could remove) and, with ``workers=0``, where that rest went:
+
+* **sampling**: the rollout outside env.step and env.reset, the policy's draw and the loop;
+* **fit**: the linear baseline's fit;
+* **passes**: the policy's batched passes (gradients, Hessian-aided or importance-weighted
+  corrections, log-probabilities);
+* **other**: the rest, Python's own work between them (Ψ, logging, checkpoints).
+
+Where a method's ``default`` preset stops the run before half the window is done (the family's
+defaults were tuned on the cart-pole and carried over; an importance log-weight past
+``max_log_weight`` stops most of them), the window is run again with the step size divided by
+100, then 10⁴, then 10⁶, until it runs, and the row says so: an iteration's work does not
 depend on the step size. Results: benchmarks/results_study_overhead.txt.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import math
 import os
 import platform
 import tempfile
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
 
 import hapg
+import hapg.sampling
 from hapg.algos import ALGORITHMS
+from hapg.baselines import LinearFeatureBaseline
 from hapg.methods import METHOD_NAMES
+from hapg.policies import _MLPPolicy
 from hapg.presets import TABLE_1, make_config
 
 TASKS = ["CartPole", "Swimmer-v5", "Reacher-v5", "Walker2d-v5", "Humanoid-v5",
          "HumanoidStandup-v5"]  # fmt: skip
 TARGET = 0.10  # issue 14: under 10 % outside env stepping with workers=0
+# Step sizes tried in turn, as divisors of the preset's, when its run stops early.
+STEP_DIVISORS = {1e-2: "100", 1e-4: "10⁴", 1e-6: "10⁶"}
+# The policy's batched passes, whose time the "passes" column sums.
+PASSES = ("log_prob", "grad", "hvp", "hapg_terms", "hapg_correction", "importance_terms",
+          "log_weights")  # fmt: skip
+
+
+@contextlib.contextmanager
+def time_spent(totals: dict[str, float], counting: list[bool]) -> Iterator[None]:
+    """Sum into ``totals``, while ``counting[0]``, the time spent in the pieces an iteration is
+    made of: the rollout outside env.step and env.reset (the policy's draw and the loop,
+    ``"sampling"``), the baseline's fit (``"fit"``) and the policy's batched passes
+    (``"passes"``). Each wrapper costs about a microsecond a call, and there are a few calls an
+    iteration, so they do not move the shares."""
+    patched: list[tuple[Any, str, Any]] = []
+
+    def patch(owner: Any, name: str, key: str, inner: Any) -> None:
+        @functools.wraps(inner)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            if not counting[0]:
+                return inner(*args, **kwargs)
+            started = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                totals[key] += time.perf_counter() - started
+
+        patched.append((owner, name, inner))
+        setattr(owner, name, timed)
+
+    rollout = hapg.sampling.rollout
+
+    def rollout_outside_env(*args: Any, **kwargs: Any) -> Any:
+        batch, stats = rollout(*args, **kwargs)
+        if counting[0]:
+            totals["sampling"] += stats.total_seconds - stats.env_seconds
+        return batch, stats
+
+    patched.append((hapg.sampling, "rollout", rollout))
+    hapg.sampling.rollout = rollout_outside_env  # what Sampler.collect calls with no workers
+    patch(LinearFeatureBaseline, "fit", "fit", LinearFeatureBaseline.fit)
+    for name in PASSES:
+        patch(_MLPPolicy, name, "passes", getattr(_MLPPolicy, name))
+    try:
+        yield
+    finally:
+        for owner, name, original in reversed(patched):
+            setattr(owner, name, original)
 
 
 class NeverEndsEarly(gym.Wrapper):
@@ -85,13 +146,17 @@ def measure(
     if step_scale != 1.0:
         key = "mbpg_k" if method in ("ismbpg", "hambpg") else "lr"
         settings[key] = getattr(make_config(task, method, preset="default"), key) * step_scale
-    with tempfile.TemporaryDirectory() as run_dir:
+    totals = {"sampling": 0.0, "fit": 0.0, "passes": 0.0}
+    counting = [False]  # from the end of the first iteration on
+    with tempfile.TemporaryDirectory() as run_dir, time_spent(totals, counting):
         algo = cls(env, preset="default", seed=0, workers=workers, verbose=0, run_dir=run_dir,
                    **settings)  # fmt: skip
-        marks: list[tuple[float, int, float]] = []
+        marks: list[tuple[float, int, float, dict[str, float]]] = []
 
         def note(a: hapg.algos.Algorithm) -> None:
-            marks.append((time.perf_counter(), a.num_timesteps, a.last_log["time/env_seconds"]))
+            now = time.perf_counter()
+            marks.append((now, a.num_timesteps, a.last_log["time/env_seconds"], dict(totals)))
+            counting[0] = True
 
         stopped = ""
         try:
@@ -109,28 +174,37 @@ def measure(
         # The first iteration's slowest worker is taken to have spent the workers' mean env
         # time (as in bench_training_share.py).
         critical_env = t["critical_env_seconds"] - marks[0][2]
+    per_probe = 1e6 / max(probes, 1)
+    pieces = {k: per_probe * (marks[-1][3][k] - marks[0][3][k]) for k in totals}
+    rest_us = per_probe * (steady_wall - critical_env)
     return {
         "iterations": len(marks),
         "probes": probes,
         "wall": steady_wall,
         "share": 1 - critical_env / steady_wall if steady_wall > 0 else math.nan,
-        "env_us": 1e6 * critical_env / max(probes, 1),
-        "rest_us": 1e6 * (steady_wall - critical_env) / max(probes, 1),
+        "env_us": per_probe * critical_env,
+        "rest_us": rest_us,
+        # With workers the rollouts run in the workers, and the fit may run inside the
+        # sampler's wait: the pieces are given for workers=0 only.
+        "pieces": {**pieces, "other": rest_us - sum(pieces.values())} if workers == 0 else None,
         "ep_len": float(algo.last_log.get("rollout/ep_len_mean", math.nan)),
         "stopped": stopped,
     }
 
 
 def measure_whole_window(task: str, method: str, workers: int, window: str) -> dict[str, Any]:
-    """:func:`measure`, and again with the step size divided by 100 if the default preset's
-    run stops (a log-weight past max_log_weight, say) before half the window: an
+    """:func:`measure`, and again with the step size divided by 100, then 10⁴, then 10⁶, while
+    the run stops (a log-weight past max_log_weight, say) before half the window: an
     iteration's work does not depend on the step size, only whether the run goes on."""
     r = measure(task, method, workers, window)
     r["note"] = ""
     if r["stopped"] and r["probes"] < window_steps(task) / 2:
         first = r["stopped"]
-        r = measure(task, method, workers, window, step_scale=0.01)
-        r["note"] = f"step size ÷ 100 (the default stopped at {first})"
+        for scale in STEP_DIVISORS:
+            r = measure(task, method, workers, window, step_scale=scale)
+            if not r["stopped"] or r["probes"] >= window_steps(task) / 2:
+                break
+        r["note"] = f"step size ÷ {STEP_DIVISORS[scale]} (the default stopped at {first})"
         if r["stopped"]:
             r["note"] += f"; stopped again at {r['stopped']}"
     elif r["stopped"]:
@@ -154,8 +228,8 @@ def main() -> None:
           f"hapg {hapg.__version__}")  # fmt: skip
     print(f"# load average before: {os.getloadavg()[0]:.2f}", flush=True)
     print("| task | method | workers | window | ep. length | probes | wall (s) | env µs/probe "
-          "| rest µs/probe | share outside | note |")  # fmt: skip
-    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
+          "| rest µs/probe | sampling | fit | passes | other | share outside | note |")  # fmt: skip
+    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     misses = []
     started = time.perf_counter()
     for task in tasks:
@@ -164,10 +238,15 @@ def main() -> None:
                 for window in windows:
                     r = measure_whole_window(task, method, w, window)
                     share = f"{100 * r['share']:.1f} %" if r["valid"] else "—"
+                    pieces = r["pieces"] or {}
+                    split = " | ".join(
+                        f"{pieces[k]:.1f}" if k in pieces else ""
+                        for k in ("sampling", "fit", "passes", "other")
+                    )
                     print(
                         f"| {task} | {method} | {w} | {window} | {r['ep_len']:.0f} "
                         f"| {r['probes']:,.0f} | {r['wall']:.1f} | {r['env_us']:.0f} "
-                        f"| {r['rest_us']:.0f} | {share} | {r['note']} |",
+                        f"| {r['rest_us']:.1f} | {split} | {share} | {r['note']} |",
                         flush=True,
                     )
                     if w == 0 and r["valid"] and not r["share"] < TARGET:

@@ -21,6 +21,7 @@ Every step in a batch is a system probe: N is what the batch cost.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,15 +63,22 @@ class Batch:
         """The number of trajectories."""
         return len(self.lengths)
 
-    @property
+    # The two index arrays below are computed once per batch (an iteration reads step_index
+    # for Ψ, the baseline's prediction and its fit) and are read-only, as the batch is.
+
+    @cached_property
     def starts(self) -> NDArray[np.int64]:
         """Row index where each trajectory starts, shape (n,)."""
-        return np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+        starts.flags.writeable = False
+        return starts
 
-    @property
+    @cached_property
     def step_index(self) -> NDArray[np.int64]:
         """The 0-based step h of every row within its trajectory, shape (N,)."""
-        return np.arange(self.n_steps, dtype=np.int64) - np.repeat(self.starts, self.lengths)
+        index = np.arange(self.n_steps, dtype=np.int64) - np.repeat(self.starts, self.lengths)
+        index.flags.writeable = False
+        return index
 
     def episode_returns(self) -> NDArray[np.float64]:
         """Undiscounted return Σ_h r_h of each trajectory, shape (n,)."""

@@ -53,8 +53,21 @@ def discount_powers(gamma: float, step_index: NDArray[np.int64]) -> NDArray[np.f
     """
     if len(step_index) == 0:
         return np.zeros(0)
-    table = np.array([gamma**h for h in range(int(np.max(step_index)) + 1)], dtype=np.float64)
-    return table[step_index]
+    return _discount_table(gamma, int(np.max(step_index)) + 1)[step_index]
+
+
+_DISCOUNT_TABLES: dict[float, NDArray[np.float64]] = {}
+
+
+def _discount_table(gamma: float, length: int) -> NDArray[np.float64]:
+    """γ^0, …, γ^(length − 1) or more, each ``gamma**h``, kept per γ: a run asks for the
+    same table every iteration, and 500 Python powers are a tenth of a millisecond."""
+    table = _DISCOUNT_TABLES.get(gamma)
+    if table is None or len(table) < length:
+        table = np.array([gamma**h for h in range(length)], dtype=np.float64)
+        table.flags.writeable = False
+        _DISCOUNT_TABLES[gamma] = table
+    return table
 
 
 def reward_terms(batch: Batch, gamma: float, kind: PsiKind) -> tuple[NDArray[np.float64], float]:
