@@ -13,6 +13,7 @@ __all__ = [
     "__version__",
     "linear_baseline_fit",
     "linear_baseline_predict",
+    "masked_crc32c",
     "num_threads",
     "reward_to_go",
     "set_caller_only",
@@ -32,6 +33,7 @@ def linear_baseline_fit(
 ) -> _F64 | None: ...
 def linear_baseline_predict(obs: _F64, step_index: NDArray[np.int64], weights: _F64) -> _F64: ...
 def reward_to_go(rewards: _F64, lengths: NDArray[np.int64], gamma: float) -> _F64: ...
+def masked_crc32c(data: bytes) -> int: ...
 
 @final
 class GaussianMLP:

@@ -7,11 +7,15 @@ no global state: each run owns its logger.
 from __future__ import annotations
 
 import csv
+import os
+import socket
+import struct
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, BinaryIO, TextIO
+
+from hapg import _core
 
 TENSORBOARD_FLUSH_SECONDS = 5.0
 
@@ -108,11 +112,9 @@ class Logger:
         for step, scalars in self._tensorboard_pending:
             self._tensorboard.add_scalars(step, scalars)
         self._tensorboard_pending = []
-        # tensorboardX's flush fsyncs the event file (record_writer.py), which every iteration
-        # would pay while the workers wait. Every few seconds is as fresh as TensorBoard's own
-        # reload interval.
+        # Handed to the OS every few seconds, as fresh as TensorBoard's own reload interval.
         if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
-            self._tensorboard.writer.flush()
+            self._tensorboard.flush()
             self._tensorboard_flushed = time.monotonic()
 
     def close(self) -> None:
@@ -122,7 +124,7 @@ class Logger:
             self._csv_file = None
         if self._tensorboard is not None:
             self.write_pending()
-            self._tensorboard.writer.close()
+            self._tensorboard.close()
             self._tensorboard = None
 
 
@@ -150,40 +152,67 @@ def _format_value(value: Any) -> str:
     return str(value)
 
 
-@dataclass
 class _TensorBoard:
-    """A TensorBoard SummaryWriter (tensorboardX's, or PyTorch's) and the Summary protocol
-    buffer of its package.
+    """A TensorBoard event file in ``folder``, written by hapg on the calling thread.
 
-    An iteration's scalars go into one event, a Summary with a value per key, as TensorFlow's
-    merged summaries are written; TensorBoard reads each value by its tag, as from an event of
-    its own. ``add_scalar`` would write an event per key, each through tensorboardX's
-    multiprocessing queue to its writer thread: 98 µs a key here (``python -c "import tempfile,
-    timeit, tensorboardX; w = tensorboardX.SummaryWriter(tempfile.mkdtemp());
-    print(timeit.timeit(lambda: w.add_scalar('a', 1.0, 0), number=20000) / 20000)"``), so a
-    dozen keys took more than a millisecond per iteration, on the critical path of a run with
-    ``workers=0``. One event of 14 scalars, its writer thread included, took 0.07-0.17 ms
-    against 0.63-1.37 ms for 14 ``add_scalar`` calls, in runs at different times of
-    ``python -c "import pathlib, tempfile, time; from hapg.logger import _tensorboard_writer;
-    w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s = {f'k{i}': 1.0 for i in
-    range(14)}; t = time.perf_counter(); [w.add_scalars(i, s) for i in range(300)];
-    w.writer.close(); print((time.perf_counter() - t) / 300)"`` (and the same with
-    ``[w.writer.add_scalar(k, v, i) for i in range(300) for k, v in s.items()]``).
+    An event file is a TFRecord file of Event protocol buffers: each record is its length
+    (u64, little-endian), the masked CRC-32C of those 8 bytes, the Event, and the Event's
+    masked CRC-32C. The first event names the format (``brain.Event:2``). An iteration's scalars
+    go into one event, a Summary with a value per key, as TensorFlow's merged summaries are
+    written; TensorBoard reads each value by its tag, as from an event of its own.
+
+    tensorboardX's SummaryWriter was used before. It hands each event through a queue to a
+    writer thread, which computes the CRCs in Python (85 µs for one iteration's event) while it
+    holds the GIL, so the run's own thread waited for it at its next core call. On Reacher,
+    with STORM-PG's 500-probe iterations and ``workers=0``, the run spent 0.3-0.5 µs a probe
+    more outside env stepping with that writer than with none (100,000-probe windows of
+    bench_study_overhead's ``measure``, alternated). Here the CRCs are the core's, and one event
+    of 14 scalars takes 27 µs: ``python -c "import pathlib, tempfile, time; from hapg.logger
+    import _tensorboard_writer; w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s =
+    {f'k{i}': 1.0 for i in range(14)}; t = time.perf_counter(); [w.add_scalars(i, s) for i in
+    range(300)]; w.close(); print((time.perf_counter() - t) / 300)"``.
     """
 
-    writer: Any
-    summary: Any  # the Summary message class
+    def __init__(self, folder: Path, event: Any, summary: Any) -> None:
+        self.event, self.summary = event, summary
+        folder.mkdir(parents=True, exist_ok=True)
+        # TensorBoard reads every file with "tfevents" in its name, in name order.
+        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}"
+        self.path = folder / name
+        self.file: BinaryIO = self.path.open("ab")
+        if self.file.tell() == 0:
+            self._write(event(wall_time=time.time(), file_version="brain.Event:2"))
 
     def add_scalars(self, step: int, scalars: dict[str, float]) -> None:
         """One event at ``step`` with every scalar of ``scalars``."""
         if not scalars:
             return
         values = [self.summary.Value(tag=k, simple_value=float(v)) for k, v in scalars.items()]
-        self.writer.file_writer.add_summary(self.summary(value=values), step)
+        self._write(
+            self.event(wall_time=time.time(), step=step, summary=self.summary(value=values))
+        )
+
+    def _write(self, event: Any) -> None:
+        data = event.SerializeToString()
+        length = struct.pack("<Q", len(data))
+        self.file.write(
+            length
+            + struct.pack("<I", _core.masked_crc32c(length))
+            + data
+            + struct.pack("<I", _core.masked_crc32c(data))
+        )
+
+    def flush(self) -> None:
+        """Hand what is written to the OS."""
+        self.file.flush()
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self.file.close()
 
 
-def _import_tensorboardx_writer() -> Any:
-    """tensorboardX's SummaryWriter, imported without importing PyTorch.
+def _import_tensorboardx_protos() -> tuple[Any, Any]:
+    """tensorboardX's Event and Summary messages, imported without importing PyTorch.
 
     Where PyTorch is installed, tensorboardX imports it with itself only to name torch.Tensor
     in type hints (tensorboardX/writer.py); hapg logs floats. That import took 2.2 of the 2.2 s
@@ -196,29 +225,30 @@ def _import_tensorboardx_writer() -> Any:
     if hide:
         sys.modules["torch"] = None  # type: ignore[assignment]
     try:
-        from tensorboardX import SummaryWriter
+        from tensorboardX.proto.event_pb2 import Event
+        from tensorboardX.proto.summary_pb2 import Summary
     finally:
         if hide and "torch" in sys.modules and sys.modules["torch"] is None:
             del sys.modules["torch"]
-    return SummaryWriter
+    return Event, Summary
 
 
 def _tensorboard_writer(folder: Path) -> _TensorBoard | None:
-    """A writer if tensorboardX, or TensorBoard with PyTorch, is installed; else None."""
+    """An event file in ``folder``/tensorboard if tensorboardX or TensorBoard is installed (for
+    the protocol buffers' classes); else None."""
     import importlib
     import importlib.util
 
     if importlib.util.find_spec("tensorboardX") is None and (
-        importlib.util.find_spec("tensorboard") is None or importlib.util.find_spec("torch") is None
+        importlib.util.find_spec("tensorboard") is None
     ):
-        return None  # checked first, so that no run pays for importing torch in vain
+        return None
     try:
-        writer_class = _import_tensorboardx_writer()
-        from tensorboardX.proto.summary_pb2 import Summary
+        event, summary = _import_tensorboardx_protos()
     except ImportError:
         try:
-            writer_class = importlib.import_module("torch.utils.tensorboard").SummaryWriter
-            Summary = importlib.import_module("tensorboard.compat.proto.summary_pb2").Summary
+            event = importlib.import_module("tensorboard.compat.proto.event_pb2").Event
+            summary = importlib.import_module("tensorboard.compat.proto.summary_pb2").Summary
         except ImportError:
             return None
-    return _TensorBoard(writer_class(log_dir=str(folder / "tensorboard")), Summary)
+    return _TensorBoard(folder / "tensorboard", event, summary)

@@ -221,16 +221,36 @@ def test_an_interrupt_after_the_deferred_fit_keeps_the_iteration_out(tmp_path, m
     assert _rows(tmp_path / "straight") == _rows(tmp_path / "split")
 
 
+def _masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC-32C, bit by bit from its definition (reflected polynomial
+    0x82F63B78, TensorFlow's mask): a check independent of the core's table-driven one."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    crc ^= 0xFFFFFFFF
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
 def _tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
-    """Every scalar in the TFRecord event files under ``folder``: tag -> [(step, value)]."""
+    """Every scalar in the TFRecord event files under ``folder``: tag -> [(step, value)].
+    Each record's two CRCs are checked, and each file must start with the version event."""
     from tensorboardX.proto.event_pb2 import Event
 
     scalars: dict[str, list[tuple[int, float]]] = {}
     for path in sorted(folder.glob("events.out.tfevents.*")):
-        data, i = path.read_bytes(), 0
+        data, i, first = path.read_bytes(), 0, True
         while i < len(data):  # records: u64 length, u32 crc, payload, u32 crc
-            (length,) = struct.unpack("<Q", data[i : i + 8])
-            event = Event.FromString(data[i + 12 : i + 12 + length])
+            header, (length,) = data[i : i + 8], struct.unpack("<Q", data[i : i + 8])
+            payload = data[i + 12 : i + 12 + length]
+            assert struct.unpack("<I", data[i + 8 : i + 12])[0] == _masked_crc32c(header)
+            assert struct.unpack("<I", data[i + 12 + length : i + 16 + length])[0] == (
+                _masked_crc32c(payload)
+            )
+            event = Event.FromString(payload)
+            assert (event.file_version == "brain.Event:2") == first, path
+            first = False
             i += 12 + length + 4
             for value in event.summary.value:
                 scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
@@ -270,7 +290,7 @@ def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
         "import sys, pathlib\n"
         "from hapg.logger import _tensorboard_writer\n"
         f"w = _tensorboard_writer(pathlib.Path({str(tmp_path)!r}))\n"
-        "w.add_scalars(0, {'a': 1.0}); w.writer.close()\n"
+        "w.add_scalars(0, {'a': 1.0}); w.close()\n"
         "assert 'torch' not in sys.modules, 'torch is in sys.modules'\n"
         f"assert not pathlib.Path({str(imported)!r}).exists(), 'torch was imported'\n"
         "import torch\n"

@@ -10,12 +10,14 @@
 //!   discounted sums;
 //! - `ridge`: the baseline fit's packed SYRK and blocked Cholesky;
 //! - `scratch`: per-thread buffers that calls reuse;
+//! - [`crc32c`]: the checksum of the TensorBoard event files the logger writes;
 //! - [`parallel`]: the thread pool and the fixed chunking that keeps results bitwise stable.
 #![deny(missing_docs)]
 
 pub mod activation;
 pub mod baseline;
 pub mod batch;
+pub mod crc32c;
 pub mod error;
 mod gemm;
 pub mod importance;

@@ -954,6 +954,12 @@ fn reward_to_go<'py>(
     })
 }
 
+/// The masked CRC-32C of `data`, as a TFRecord (TensorBoard's event file) stores it.
+#[pyfunction]
+fn masked_crc32c(data: &[u8]) -> u32 {
+    crate::crc32c::masked_crc32c(data)
+}
+
 /// The Rust core of hapg.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -968,5 +974,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(linear_baseline_fit, m)?)?;
     m.add_function(wrap_pyfunction!(linear_baseline_predict, m)?)?;
     m.add_function(wrap_pyfunction!(reward_to_go, m)?)?;
+    m.add_function(wrap_pyfunction!(masked_crc32c, m)?)?;
     Ok(())
 }
