@@ -24,8 +24,8 @@ The share is measured along the run's critical path, as bench_training_share.py'
 end of the first iteration to the end of the window (start-up and imports excluded). With
 ``workers=0`` that is the main process's own time in env.step and env.reset.
 
-Every task and method with ``--workers 0`` took about 25 minutes on 2 cores, in the pieces that
-made benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the
+Every task and method with ``--workers 0`` took 8.5 minutes on the 2-core Zen 5 VM of
+benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the
 rest per probe (what a faster hapg could remove) and, with ``workers=0``, where that rest went:
 
 * **sampling**: the rollout outside env.step and env.reset, the policy's draw and the loop;
