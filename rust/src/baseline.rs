@@ -358,14 +358,7 @@ mod tests {
                 )
             };
             let fresh = run();
-            let stale: Vec<Scratch> = (0..crate::scratch::SPARES)
-                .map(|i| {
-                    let mut buffer = Scratch::unset(1 << (i % 18));
-                    buffer.fill(f64::NAN);
-                    buffer
-                })
-                .collect();
-            drop(stale);
+            crate::scratch::fill_spares_with_nan(|i| 1 << (i % 18));
             let again = run();
             let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&fresh.0), bits(&again.0), "n = {n}: primal");

@@ -510,14 +510,7 @@ mod tests {
             };
             let fresh = run();
             // Fill this thread's list of spares with NaN buffers of every size.
-            let stale: Vec<Scratch> = (0..crate::scratch::SPARES)
-                .map(|i| {
-                    let mut buffer = Scratch::unset(16 * (i + 1) * n);
-                    buffer.fill(f64::NAN);
-                    buffer
-                })
-                .collect();
-            drop(stale);
+            crate::scratch::fill_spares_with_nan(|i| 16 * (i + 1) * n);
             let again = run();
             let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&fresh.0), bits(&again.0), "n = {n}: output");

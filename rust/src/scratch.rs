@@ -15,7 +15,7 @@ pub struct Scratch(Vec<f64>);
 
 /// Spares kept per thread; a dual pass holds about two per layer at once, and the importance
 /// weights' call one per layer for each chunk of a block (see `importance.rs`) besides.
-pub(crate) const SPARES: usize = 32;
+const SPARES: usize = 32;
 
 thread_local! {
     static SPARE: RefCell<Vec<Vec<f64>>> = const { RefCell::new(Vec::new()) };
@@ -74,4 +74,18 @@ impl DerefMut for Scratch {
     fn deref_mut(&mut self) -> &mut [f64] {
         &mut self.0
     }
+}
+
+/// Fills this thread's list of spares with NaN buffers, the `i`-th of `len(i)` values, for
+/// tests that a call's results do not depend on what its reused buffers held.
+#[cfg(test)]
+pub(crate) fn fill_spares_with_nan(len: impl Fn(usize) -> usize) {
+    let stale: Vec<Scratch> = (0..SPARES)
+        .map(|i| {
+            let mut buffer = Scratch::unset(len(i));
+            buffer.fill(f64::NAN);
+            buffer
+        })
+        .collect();
+    drop(stale);
 }
