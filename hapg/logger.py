@@ -161,11 +161,11 @@ class _TensorBoard:
     go into one event, a Summary with a value per key, as TensorFlow's merged summaries are
     written; TensorBoard reads each value by its tag, as from an event of its own.
 
-    tensorboardX's SummaryWriter was used before. It hands each event through a queue to a
-    writer thread, which computes the CRCs in Python (85 µs for one iteration's event) while it
-    holds the GIL, so the run's own thread waited for it at its next core call. On Reacher,
-    with STORM-PG's 500-probe iterations and ``workers=0``, the run spent 0.3-0.5 µs a probe
-    more outside env stepping with that writer than with none (100,000-probe windows of
+    Why not tensorboardX's SummaryWriter: it hands each event through a queue to a writer
+    thread, which computes the CRCs in Python (85 µs for one iteration's event) while it holds
+    the GIL, so the run's own thread waits for it at its next core call. On Reacher, with
+    STORM-PG's 500-probe iterations and ``workers=0``, a run spent 0.3-0.5 µs a probe more
+    outside env stepping with that writer than with none (100,000-probe windows of
     bench_study_overhead's ``measure``, alternated). Here the CRCs are the core's, and one event
     of 14 scalars takes 27 µs: ``python -c "import pathlib, tempfile, time; from hapg.logger
     import _tensorboard_writer; w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s =
