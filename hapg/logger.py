@@ -162,11 +162,14 @@ class _TensorBoard:
     written; TensorBoard reads each value by its tag, as from an event of its own.
 
     Why not tensorboardX's SummaryWriter: it hands each event through a queue to a writer
-    thread, which computes the CRCs in Python (85 µs for one iteration's event) while it holds
-    the GIL, so the run's own thread waits for it at its next core call. On Reacher, with
-    STORM-PG's 500-probe iterations and ``workers=0``, a run spent 0.3-0.5 µs a probe more
-    outside env stepping with that writer than with none (100,000-probe windows of
-    bench_study_overhead's ``measure``, alternated). Here the CRCs are the core's, and one event
+    thread, which computes the CRCs in Python while it holds the GIL (65 µs for an event of 424
+    bytes: ``python -c "import timeit; from tensorboardX.crc32c import crc32c; d = bytes(424);
+    print(timeit.timeit(lambda: crc32c(d), number=1000))"``, in ms), so the run's own thread
+    waits for it at its next core call. Reacher STORM-PG with ``workers=0`` spent 14.0 % of its
+    time outside env stepping with that writer (at 22be61b) and 12.6 % with this one, and
+    12.8 % with no TensorBoard at all: medians of three alternated runs of ``python
+    benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01 --probes 100000``
+    (``--no-tensorboard`` for the last). Here the CRCs are the core's, and one event
     of 14 scalars takes 27 µs: ``python -c "import pathlib, tempfile, time; from hapg.logger
     import _tensorboard_writer; w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s =
     {f'k{i}': 1.0 for i in range(14)}; t = time.perf_counter(); [w.add_scalars(i, s) for i in
@@ -178,8 +181,7 @@ class _TensorBoard:
         folder.mkdir(parents=True, exist_ok=True)
         # TensorBoard reads every file with "tfevents" in its name, in name order.
         name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}"
-        self.path = folder / name
-        self.file: BinaryIO = self.path.open("ab")
+        self.file: BinaryIO = (folder / name).open("ab")
         if self.file.tell() == 0:
             self._write(event(wall_time=time.time(), file_version="brain.Event:2"))
 
