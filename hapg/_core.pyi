@@ -1,5 +1,6 @@
 """Type stubs for the Rust extension ``hapg._core`` (checked with ``mypy.stubtest``)."""
 
+from collections.abc import Callable
 from typing import Any, final
 
 import numpy as np
@@ -10,6 +11,7 @@ __all__ = [
     "CategoricalMLP",
     "GaussianMLP",
     "GaussianStepper",
+    "NonFiniteObservation",
     "__version__",
     "linear_baseline_fit",
     "linear_baseline_predict",
@@ -24,6 +26,9 @@ __version__: str
 CHUNK: int
 
 _F64 = NDArray[np.float64]
+
+class NonFiniteObservation(ValueError):
+    """The env returned an observation with NaN or an infinity in it."""
 
 def set_num_threads(threads: int) -> None: ...
 def num_threads() -> int: ...
@@ -90,6 +95,9 @@ class GaussianMLP:
 @final
 class GaussianStepper:
     def step(self, obs: Any) -> _F64: ...
+    def episode(
+        self, env_step: Callable[[_F64], tuple[Any, ...]], obs: Any, horizon: int
+    ) -> tuple[_F64, bool, float]: ...
     def take(self) -> tuple[_F64, _F64]: ...
     def __len__(self) -> int: ...
 

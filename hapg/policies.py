@@ -326,9 +326,15 @@ class GaussianMLPPolicy(_MLPPolicy):
         returns the observations ``(n, obs_dim)`` and the unclipped actions ``(n, act_dim)``
         kept so far. ``capacity`` reserves room for that many steps.
 
+        ``stepper.episode(env.step, obs, horizon)`` runs a whole episode from its first
+        observation: ``step`` then ``env.step`` until ``terminated``, ``truncated`` or the
+        horizon. It returns the rewards, whether the episode ended by ``terminated``, and the
+        seconds spent in ``env.step``; an observation that is not finite raises
+        :class:`hapg.sampling.NonFiniteObservation`, naming its step.
+
         Against a numpy row write and a call to :meth:`sample` per step, it looks up the
-        generator and the bounds once per rollout (``benchmarks/bench_sampling.py`` times
-        the loop's parts).
+        generator and the bounds once per rollout, and the episode's loop runs in the core
+        (``benchmarks/bench_sampling.py`` times the loop's parts).
         """
         if operator.index(capacity) < 0:
             raise ValueError(f"capacity: expected 0 or more steps, got {capacity}")

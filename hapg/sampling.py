@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from hapg._core import GaussianStepper, NonFiniteObservation
 from hapg.batch import Batch
 from hapg.policies import GaussianMLPPolicy, Policy
 
@@ -216,12 +217,11 @@ def rollout(
     reset_seed: int | None = int(env_ss.generate_state(1)[0])
 
     space = env.action_space
-    obs_dim = int(np.prod(env.observation_space.shape or (1,)))
     capacity = n_probes + horizon
-    rew_buf = np.empty(capacity)
-    # A Gaussian policy's steps go through its stepper: one core call keeps the observation,
-    # draws the action, keeps it unclipped for the batch and returns it clipped for the env.
-    stepper = None
+    # A Gaussian policy's episodes run in the core (GaussianStepper.episode): a step keeps the
+    # observation, draws the action, keeps it unclipped for the batch and gives the env the
+    # action clipped to its bounds. Other policies step in Python (_SampleStepper).
+    stepper: GaussianStepper | _SampleStepper
     if isinstance(policy, GaussianMLPPolicy):
         if not isinstance(space, gym.spaces.Box):
             raise EnvError(f"a Gaussian policy needs a Box action space; the env's is {space}")
@@ -229,12 +229,9 @@ def rollout(
         high = np.asarray(space.high, dtype=np.float64)
         stepper = policy.stepper(noise_rng, low, high, capacity)
     else:
-        obs_buf = np.empty((capacity, obs_dim))
-        act_buf: NDArray[Any] = (
-            np.empty((capacity, space.shape[0]))
-            if isinstance(space, gym.spaces.Box)
-            else np.empty(capacity, dtype=np.int64)
-        )
+        obs_dim = int(np.prod(env.observation_space.shape or (1,)))
+        stepper = _SampleStepper(policy, noise_rng, obs_dim, space, capacity)
+    rewards: list[NDArray[np.float64]] = []
     lengths: list[int] = []
     terminated_flags: list[bool] = []
     alphas: list[float] = []
@@ -250,36 +247,17 @@ def rollout(
         obs, _ = env.reset(seed=reset_seed)
         env_seconds += time.perf_counter() - t0
         reset_seed = None  # later resets continue the env's own stream, as Gymnasium intends
-        ended_by_termination = False
-        for h in range(horizon):
-            try:
-                if stepper is not None:
-                    env_action = stepper.step(obs)
-                else:
-                    obs_buf[n + h] = obs
-                    env_action = act_buf[n + h] = policy.sample(obs_buf[n + h], noise_rng)
-            except ValueError:
-                _check_observation(np.asarray(obs, dtype=np.float64).ravel(), h)  # NaN, inf
-                raise
-            t0 = time.perf_counter()
-            obs, reward, terminated, truncated, _ = env.step(env_action)
-            env_seconds += time.perf_counter() - t0
-            rew_buf[n + h] = reward
-            if terminated or truncated:
-                ended_by_termination = bool(terminated)
-                break
-        length = h + 1
-        lengths.append(length)
+        episode_rewards, ended_by_termination, stepping = stepper.episode(env.step, obs, horizon)
+        env_seconds += stepping
+        rewards.append(episode_rewards)
+        lengths.append(len(episode_rewards))
         terminated_flags.append(ended_by_termination)
-        n += length
-    if stepper is not None:
-        obs_rows, actions = stepper.take()
-    else:
-        obs_rows, actions = obs_buf[:n].copy(), act_buf[:n].copy()
+        n += len(episode_rewards)
+    obs_rows, actions = stepper.take()
     batch = Batch(
         obs=obs_rows,
         actions=actions,
-        rewards=rew_buf[:n].copy(),
+        rewards=np.concatenate(rewards),
         lengths=np.array(lengths, dtype=np.int64),
         terminated=np.array(terminated_flags, dtype=bool),
         alphas=np.array(alphas) if direction is not None else None,
@@ -287,8 +265,53 @@ def rollout(
     return batch, RolloutStats(env_seconds, time.perf_counter() - started)
 
 
-class NonFiniteObservation(ValueError):
-    """The env returned an observation with NaN or an infinity in it."""
+class _SampleStepper:
+    """What ``GaussianStepper.episode`` does, in Python, for a policy without a core stepper
+    (a categorical one): each step keeps the observation, draws the action with
+    ``policy.sample`` and keeps it, and the env is given that action."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        rng: np.random.Generator,
+        obs_dim: int,
+        space: gym.Space[Any],
+        capacity: int,
+    ) -> None:
+        self.policy, self.rng, self.n = policy, rng, 0
+        self.obs = np.empty((capacity, obs_dim))
+        self.actions: NDArray[Any] = (
+            np.empty((capacity, space.shape[0]))
+            if isinstance(space, gym.spaces.Box)
+            else np.empty(capacity, dtype=np.int64)
+        )
+
+    def episode(
+        self, env_step: Callable[[Any], tuple[Any, ...]], obs: Any, horizon: int
+    ) -> tuple[NDArray[np.float64], bool, float]:
+        rewards: list[float] = []
+        env_seconds = 0.0
+        terminated = False
+        for h in range(horizon):
+            row = self.n + h
+            try:
+                self.obs[row] = obs
+                action = self.actions[row] = self.policy.sample(self.obs[row], self.rng)
+            except ValueError:
+                _check_observation(np.asarray(obs, dtype=np.float64).ravel(), h)  # NaN, inf
+                raise
+            t0 = time.perf_counter()
+            obs, reward, ended, cut, _ = env_step(action)
+            env_seconds += time.perf_counter() - t0
+            rewards.append(reward)
+            if ended or cut:
+                terminated = bool(ended)
+                break
+        self.n += len(rewards)
+        return np.array(rewards, dtype=np.float64), terminated, env_seconds
+
+    def take(self) -> tuple[NDArray[np.float64], NDArray[Any]]:
+        return self.obs[: self.n].copy(), self.actions[: self.n].copy()
 
 
 def _check_observation(obs: NDArray[np.float64], step: int) -> None:

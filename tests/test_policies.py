@@ -631,6 +631,81 @@ def test_the_stepper_keeps_the_generator_alive_and_shares_its_lock():
     )
 
 
+class ScriptedEnvStep:
+    """An env's ``step`` that returns given observations and rewards and records each action
+    it was given; it ends the episode at step ``end`` by ``terminated`` or ``truncated``."""
+
+    def __init__(self, observations, rewards, end=None, by="terminated"):
+        self.observations, self.rewards, self.end, self.by = observations, rewards, end, by
+        self.actions = []
+
+    def __call__(self, action):
+        h = len(self.actions)
+        self.actions.append(action.copy())
+        ended = h == self.end
+        flags = (ended, False) if self.by == "terminated" else (False, np.bool_(ended))
+        return self.observations[h + 1], self.rewards[h], *flags, {}
+
+
+def test_an_episode_steps_the_env_as_the_python_loop_does():
+    # The episode loop in the core against the loop it replaced, step for step: the same
+    # draws from the same generator, the env given the clipped action, the unclipped one
+    # kept, and every reward type an env may return (float, numpy scalars, int) as float64.
+    policy = GaussianMLPPolicy(3, 2, (5,), init_std=3.0, seed=1)
+    observations = np.random.default_rng(7).standard_normal((8, 3))
+    rewards = [1.5, np.float32(0.25), np.float64(-2.0), 3, 0.5, 0.125, 7.0]
+    low, high = np.array([-1.0, -0.5]), np.array([1.0, 0.5])
+    for end, by, horizon in ((4, "terminated", 7), (2, "truncated", 7), (None, "", 6)):
+        reference, rng = np.random.default_rng(3), np.random.default_rng(3)
+        env_step = ScriptedEnvStep(observations, rewards, end, by)
+        stepper = policy.stepper(rng, low, high)
+        got_rewards, terminated, env_seconds = stepper.episode(env_step, observations[0], horizon)
+        length = horizon if end is None else end + 1
+        want = np.array([policy.sample(o, reference) for o in observations[:length]])
+        np.testing.assert_array_equal(np.array(env_step.actions), np.clip(want, low, high))
+        kept_obs, kept_actions = stepper.take()
+        np.testing.assert_array_equal(kept_obs, observations[:length])
+        np.testing.assert_array_equal(kept_actions, want)  # unclipped, to the bit
+        assert got_rewards.dtype == np.float64
+        np.testing.assert_array_equal(got_rewards, np.array(rewards[:length], dtype=np.float64))
+        assert terminated is (by == "terminated")
+        assert 0.0 <= env_seconds < 1.0
+
+
+def test_an_episode_names_what_the_env_returned_wrong_and_passes_its_errors_through():
+    policy = GaussianMLPPolicy(3, 2, (4,), seed=0)
+    obs = np.zeros(3)
+
+    def stepper():
+        return policy.stepper(np.random.default_rng(0), -np.ones(2), np.ones(2))
+
+    with pytest.raises(TypeError, match=r"returned a tuple of 4 items, not \(obs, reward"):
+        stepper().episode(lambda a: (obs, 1.0, False, {}), obs, 3)
+    with pytest.raises(TypeError, match="returned a list, not"):
+        stepper().episode(lambda a: [obs, 1.0, False, False, {}], obs, 3)
+    with pytest.raises(TypeError, match="a reward of a str, not a real number"):
+        stepper().episode(lambda a: (obs, "1.0", False, False, {}), obs, 3)
+    failure = RuntimeError("the simulator failed")
+
+    def failing_step(action):
+        raise failure
+
+    with pytest.raises(RuntimeError) as raised:
+        stepper().episode(failing_step, obs, 3)
+    assert raised.value is failure
+    # A NaN observation after two good steps: named with its step and entry, and not kept.
+    bad = np.array([0.0, 0.0, np.nan])
+    steps = ScriptedEnvStep(np.array([obs, obs, bad, obs]), [1.0, 1.0, 1.0], end=None)
+    kept = stepper()
+    with pytest.raises(hapg._core.NonFiniteObservation, match=r"\(nan in its entry 2, at step 2 "):
+        kept.episode(steps, obs, 3)
+    assert len(kept) == 2
+    assert issubclass(hapg._core.NonFiniteObservation, ValueError)
+    for value, spelled in ((np.inf, "inf"), (-np.inf, "-inf")):
+        with pytest.raises(ValueError, match=rf"\({spelled} in its entry 0, at step 0 "):
+            stepper().episode(steps, np.array([value, 0.0, 0.0]), 3)
+
+
 # --------------------------------------------------------------------------------------------
 # The importance-weighted correction: importance_terms and log_weights
 # --------------------------------------------------------------------------------------------

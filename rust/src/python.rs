@@ -18,11 +18,20 @@ use numpy::npyffi::random::bitgen_t;
 use numpy::{
     Element, IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods,
 };
-use pyo3::exceptions::{PyMemoryError, PyRuntimeError, PyValueError};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyMemoryError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::intern;
 use pyo3::prelude::*;
-use pyo3::types::PyCapsule;
+use pyo3::types::{PyCapsule, PyTuple};
 use std::borrow::Cow;
+use std::time::Instant;
+
+create_exception!(
+    _core,
+    NonFiniteObservation,
+    PyValueError,
+    "The env returned an observation with NaN or an infinity in it."
+);
 
 /// See the comment on `mimalloc` in Cargo.toml.
 #[global_allocator]
@@ -635,6 +644,74 @@ impl GaussianStepper {
         py: Python<'py>,
         obs: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        self.keep_and_draw(py, obs, None)
+    }
+
+    /// One episode from its first observation `obs`: for each step up to `horizon`, what
+    /// `step` does, then `env_step(action)` (the env's `step`, with Gymnasium's
+    /// `(obs, reward, terminated, truncated, info)`), until `terminated` or `truncated`.
+    /// Returns the rewards (float64, one a step), whether it ended by `terminated`, and the
+    /// seconds spent inside `env_step`. The loop runs here rather than in Python because its
+    /// bytecode was half the sampler's time outside the env on the small nets
+    /// (`python benchmarks/bench_sampling.py`). An observation that is not finite raises
+    /// `NonFiniteObservation`, naming the step; an error of `env_step` passes through as it is.
+    fn episode<'py>(
+        &mut self,
+        py: Python<'py>,
+        env_step: &Bound<'py, PyAny>,
+        obs: &Bound<'py, PyAny>,
+        horizon: usize,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool, f64)> {
+        let mut obs = obs.clone();
+        let mut rewards = allocated::<f64>(horizon.min(1 << 16), "horizon", "the rewards")?;
+        let mut env_seconds = 0.0;
+        let mut terminated = false;
+        for h in 0..horizon {
+            let action = self.keep_and_draw(py, &obs, Some(h))?;
+            let started = Instant::now();
+            let result = env_step.call1((action,))?;
+            env_seconds += started.elapsed().as_secs_f64();
+            let (next_obs, reward, ended, cut) = step_result(&result)?;
+            rewards.push(reward);
+            if ended || cut {
+                terminated = ended;
+                break;
+            }
+            obs = next_obs;
+        }
+        Ok((rewards.into_pyarray(py), terminated, env_seconds))
+    }
+
+    /// The steps kept so far.
+    fn __len__(&self) -> usize {
+        self.obs.len() / self.obs_dim
+    }
+
+    /// The observations `(n, obs_dim)` and unclipped actions `(n, act_dim)` kept, as new
+    /// arrays; the stepper is empty afterwards.
+    #[allow(clippy::type_complexity)]
+    fn take<'py>(
+        &mut self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+        let n = self.obs.len() / self.obs_dim;
+        let obs = Array2::from_shape_vec((n, self.obs_dim), std::mem::take(&mut self.obs))
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let actions = Array2::from_shape_vec((n, self.act_dim), std::mem::take(&mut self.actions))
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok((obs.into_pyarray(py), actions.into_pyarray(py)))
+    }
+}
+
+impl GaussianStepper {
+    /// What `step` does. In an episode (`episode_step` is the step's index) an observation
+    /// that is not finite is a `NonFiniteObservation` that names the step and the entry.
+    fn keep_and_draw<'py>(
+        &mut self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
+        episode_step: Option<usize>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let converted;
         let obs = if obs.cast::<PyArrayDyn<f64>>().is_ok() {
             obs
@@ -666,6 +743,13 @@ impl GaussianStepper {
             Err(_) => self.obs.extend(array.to_owned_array().iter().copied()), // not contiguous
         }
         let kept = &self.obs[start..];
+        if let Some(step) = episode_step {
+            if let Some(entry) = kept.iter().position(|x| !x.is_finite()) {
+                let message = non_finite_message(kept[entry], entry, step);
+                self.obs.truncate(start);
+                return Err(NonFiniteObservation::new_err(message));
+            }
+        }
         let drawn = self.rng.draw(py, |uniform| {
             policy.policy.sample(&policy.theta, kept, &[1, d], uniform)
         });
@@ -684,25 +768,60 @@ impl GaussianStepper {
         self.actions.extend_from_slice(&action);
         Ok(clipped.into_pyarray(py))
     }
+}
 
-    /// The steps kept so far.
-    fn __len__(&self) -> usize {
-        self.obs.len() / self.obs_dim
+/// What `hapg.sampling` has always said of an observation that is not finite (numpy's
+/// spelling of the value: nan, inf, -inf).
+fn non_finite_message(value: f64, entry: usize, step: usize) -> String {
+    let value = if value.is_nan() {
+        "nan".to_string()
+    } else {
+        value.to_string()
+    };
+    format!(
+        "the env returned an observation that is not finite ({value} in its entry {entry}, at \
+         step {step} of an episode); the simulation may have become unstable"
+    )
+}
+
+/// Gymnasium's `(obs, reward, terminated, truncated, info)`: the observation, the reward as a
+/// float, and the two flags by Python truth; a TypeError naming what came back otherwise.
+fn step_result<'py>(result: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, f64, bool, bool)> {
+    let not_five = || {
+        PyTypeError::new_err(format!(
+            "the env's step returned {}, not (obs, reward, terminated, truncated, info)",
+            describe(result)
+        ))
+    };
+    let items = result.cast::<PyTuple>().map_err(|_| not_five())?;
+    if items.len() != 5 {
+        return Err(not_five());
     }
+    let reward = items.get_item(1)?;
+    let reward = reward.extract::<f64>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "the env's step returned a reward of {}, not a real number",
+            describe(&reward)
+        ))
+    })?;
+    Ok((
+        items.get_item(0)?,
+        reward,
+        items.get_item(2)?.is_truthy()?,
+        items.get_item(3)?.is_truthy()?,
+    ))
+}
 
-    /// The observations `(n, obs_dim)` and unclipped actions `(n, act_dim)` kept, as new
-    /// arrays; the stepper is empty afterwards.
-    #[allow(clippy::type_complexity)]
-    fn take<'py>(
-        &mut self,
-        py: Python<'py>,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
-        let n = self.obs.len() / self.obs_dim;
-        let obs = Array2::from_shape_vec((n, self.obs_dim), std::mem::take(&mut self.obs))
-            .map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let actions = Array2::from_shape_vec((n, self.act_dim), std::mem::take(&mut self.actions))
-            .map_err(|e| PyValueError::new_err(e.to_string()))?;
-        Ok((obs.into_pyarray(py), actions.into_pyarray(py)))
+/// "a tuple of 4 items", "a str": for error messages about what an env returned.
+fn describe(obj: &Bound<'_, PyAny>) -> String {
+    let name = obj
+        .get_type()
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_default();
+    match obj.cast::<PyTuple>() {
+        Ok(t) => format!("a tuple of {} items", t.len()),
+        Err(_) => format!("a {name}"),
     }
 }
 
@@ -968,6 +1087,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<GaussianMLP>()?;
     m.add_class::<CategoricalMLP>()?;
     m.add_class::<GaussianStepper>()?;
+    m.add(
+        "NonFiniteObservation",
+        m.py().get_type::<NonFiniteObservation>(),
+    )?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(set_caller_only, m)?)?;
