@@ -853,3 +853,37 @@ def test_pooled_correction_spread_estimates_the_variance_of_their_sum():
     copy = CorrectionSpread(d)
     copy.set_state(spread.get_state())
     assert copy.variance() == spread.variance()
+
+
+def test_a_runs_bits_do_not_depend_on_how_many_threads_numpy_s_blas_has(tmp_path):
+    # OpenBLAS splits a dot product of over 10,000 entries between its threads, so a norm of
+    # θ on a large net had other last bits on a machine with other cores, and so did every
+    # step after it. learn holds numpy's BLAS to one thread. The control: the same norm,
+    # outside learn, does change with the thread count here (else the check proves nothing).
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import numpy as np, hapg\n"
+        "x = np.random.default_rng(0).standard_normal(41_000)\n"
+        "print(repr(float(np.linalg.norm(x))))\n"
+        "run = hapg.HAPG('CartPole', seed=0, verbose=0, workers=0, m0=400, m=100,\n"
+        "                hidden_sizes=(128, 96))\n"
+        "assert run.policy.num_params > 10_000\n"
+        "run.learn(1_000)\n"
+        "print(run.policy.get_params().tobytes().hex())\n"
+    )
+
+    def run(threads: str) -> list[str]:
+        done = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path,
+            env={**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads},
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        return done.stdout.split()
+
+    (norm_1, theta_1), (norm_2, theta_2) = run("1"), run("2")
+    if norm_1 == norm_2:
+        pytest.skip("numpy's BLAS gives a long norm the same bits on one thread and on two")
+    assert theta_1 == theta_2

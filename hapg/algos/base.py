@@ -24,6 +24,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from hapg import _core
 from hapg.algos.diagnostics import Correction, record_diagnostics
@@ -349,6 +350,14 @@ class Algorithm:
         total = self.config.total_steps if total_steps is None else int(total_steps)
         if total < 1:
             raise ValueError(f"total_steps: expected a positive number of probes, got {total}")
+        # numpy's BLAS on one thread while training. OpenBLAS splits a dot product of over
+        # 10,000 entries (a norm of θ on the Humanoid nets) between threads, which changes
+        # its last bits with the machine's core count, and its idle threads then spin on the
+        # core that the sampler's workers or a study's other job need.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._learn(total, callback)
+
+    def _learn(self, total: int, callback: Callback | None) -> Algorithm:
         if self.run_dir is not None:
             self._prepare_run_dir()
         logger = Logger(self.run_dir, self.verbose, keep_rows=self._csv_rows, write=self._print)
