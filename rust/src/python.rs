@@ -760,13 +760,17 @@ impl GaussianStepper {
                 return Err(e);
             }
         };
-        let clipped: Vec<f64> = action
-            .iter()
-            .zip(self.low.iter().zip(&self.high))
-            .map(|(a, (low, high))| a.max(*low).min(*high))
-            .collect();
+        // Written straight into a numpy-owned array: a Vec handed to numpy would bring a
+        // second Python object, its owner, every step.
+        let clipped = PyArray1::from_iter(
+            py,
+            action
+                .iter()
+                .zip(self.low.iter().zip(&self.high))
+                .map(|(a, (low, high))| a.max(*low).min(*high)),
+        );
         self.actions.extend_from_slice(&action);
-        Ok(clipped.into_pyarray(py))
+        Ok(clipped)
     }
 }
 
