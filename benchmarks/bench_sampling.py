@@ -610,8 +610,9 @@ SEG_STEP, SEG_RESET = SEGMENTS[1], SEGMENTS[3]
 def instrumented_rollout(
     env: gym.Env, policy: hapg.GaussianMLPPolicy, horizon: int, n_probes: int, seed: int
 ) -> tuple[dict[str, float], int]:
-    """rollout()'s per-step loop (Gaussian policy, no direction) with a perf_counter around each
-    statement."""
+    """The per-step loop that rollout() ran in Python (Gaussian policy, no direction) until
+    GaussianStepper.episode took it into the core, with a perf_counter around each statement.
+    rollout() itself is timed beside it, uninstrumented (Breakdown.rollout_total)."""
     clock = time.perf_counter
     noise_rng = np.random.default_rng(seed)
     stepper = policy.stepper(noise_rng, *_bounds(env), n_probes + horizon)

@@ -164,7 +164,10 @@ macro_rules! with_f64 {
 struct BitGenerator {
     _bit_generator: Py<PyAny>,
     _capsule: Py<PyAny>,
-    lock: Py<PyAny>,
+    // The lock's bound `acquire` and `release`, looked up once: a rollout calls them at every
+    // step, and the lookup was a third of their cost.
+    acquire: Py<PyAny>,
+    release: Py<PyAny>,
     raw: *mut bitgen_t,
 }
 
@@ -199,27 +202,27 @@ impl BitGenerator {
             .map_err(|_| not_a_generator())?
             .cast::<bitgen_t>()
             .as_ptr();
-        let lock = bit_generator.getattr(intern!(py, "lock"))?.unbind();
+        let lock = bit_generator.getattr(intern!(py, "lock"))?;
         Ok(BitGenerator {
+            acquire: lock.getattr(intern!(py, "acquire"))?.unbind(),
+            release: lock.getattr(intern!(py, "release"))?.unbind(),
             _bit_generator: bit_generator.unbind(),
             _capsule: capsule.into_any().unbind(),
-            lock,
             raw,
         })
     }
 
     /// Runs `f` with uniform draws in [0, 1), holding the lock for the length of the call.
     fn draw<R>(&self, py: Python<'_>, f: impl FnOnce(&mut dyn FnMut() -> f64) -> R) -> PyResult<R> {
-        let lock = self.lock.bind(py);
-        lock.call_method0(intern!(py, "acquire"))?;
+        self.acquire.bind(py).call0()?;
         // Released when this returns, and on any unwind too, so the Generator never stays locked.
         struct Release<'a, 'py>(&'a Bound<'py, PyAny>);
         impl Drop for Release<'_, '_> {
             fn drop(&mut self) {
-                let _ = self.0.call_method0(intern!(self.0.py(), "release"));
+                let _ = self.0.call0();
             }
         }
-        let _release = Release(lock);
+        let _release = Release(self.release.bind(py));
         let bitgen = self.raw;
         // SAFETY: `bitgen` points into `self._bit_generator`, which this struct keeps alive, and
         // we hold its lock, so no other thread draws from the same state meanwhile.
