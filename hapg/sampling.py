@@ -257,7 +257,7 @@ def rollout(
     batch = Batch(
         obs=obs_rows,
         actions=actions,
-        rewards=np.concatenate(rewards),
+        rewards=np.concatenate(rewards) if rewards else np.zeros(0),
         lengths=np.array(lengths, dtype=np.int64),
         terminated=np.array(terminated_flags, dtype=bool),
         alphas=np.array(alphas) if direction is not None else None,

@@ -394,6 +394,14 @@ def test_gaussian_actions_clipped_for_the_env_and_kept_unclipped_in_the_batch():
     np.testing.assert_array_equal(received, np.clip(batch.actions, -1.0, 1.0))
 
 
+def test_a_rollout_of_no_probes_is_an_empty_batch():
+    policy = hapg.GaussianMLPPolicy(2, 1, (), seed=0)
+    env = RecordingEnv(end_at=20, bound=1.0)
+    batch, _ = rollout(env, policy, 20, 0, policy.get_params(), None, np.random.SeedSequence(0))
+    assert batch.n_steps == 0 and batch.rewards.shape == (0,) and batch.obs.shape == (0, 2)
+    assert env.received == []
+
+
 def test_discrete_env_samples_int_actions():
     policy = hapg.CategoricalMLPPolicy(4, 2, (8,), seed=0)
     with Sampler("CartPole-v1", policy, horizon=200, seed=0, workers=0) as s:
