@@ -701,6 +701,9 @@ def test_an_episode_names_what_the_env_returned_wrong_and_passes_its_errors_thro
         kept.episode(steps, obs, 3)
     assert len(kept) == 2
     assert issubclass(hapg._core.NonFiniteObservation, ValueError)
+    # It pickles, as an error sent from another process must.
+    error = hapg._core.NonFiniteObservation("a message")
+    assert type(pickle.loads(pickle.dumps(error))) is type(error)
     for value, spelled in ((np.inf, "inf"), (-np.inf, "-inf")):
         with pytest.raises(ValueError, match=rf"\({spelled} in its entry 0, at step 0 "):
             stepper().episode(steps, np.array([value, 0.0, 0.0]), 3)

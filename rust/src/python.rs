@@ -26,8 +26,10 @@ use pyo3::types::{PyCapsule, PyTuple};
 use std::borrow::Cow;
 use std::time::Instant;
 
+// Named by its full path, so that the class can be found again when an exception is unpickled
+// (in another process, say).
 create_exception!(
-    _core,
+    hapg._core,
     NonFiniteObservation,
     PyValueError,
     "The env returned an observation with NaN or an infinity in it."
