@@ -315,6 +315,8 @@ class _SampleStepper:
 
 
 def _check_observation(obs: NDArray[np.float64], step: int) -> None:
+    # The core's GaussianStepper.episode gives the same message (non_finite_message in
+    # rust/src/python.rs); tests/test_sampling.py checks that the two agree.
     bad = np.flatnonzero(~np.isfinite(obs))
     if len(bad):
         raise NonFiniteObservation(

@@ -23,7 +23,14 @@ from hapg.baselines import LinearFeatureBaseline, linear_features
 from hapg.batch import Batch
 from hapg.envs import CONTINUOUS_CARTPOLE_ID, ContinuousCartPoleEnv
 from hapg.returns import center_and_scale, discounted_returns
-from hapg.sampling import EnvError, Sampler, describe_env, make_env, rollout
+from hapg.sampling import (
+    EnvError,
+    NonFiniteObservation,
+    Sampler,
+    describe_env,
+    make_env,
+    rollout,
+)
 
 # -- the continuous cart-pole ---------------------------------------------------------------
 
@@ -400,6 +407,42 @@ def test_a_rollout_of_no_probes_is_an_empty_batch():
     batch, _ = rollout(env, policy, 20, 0, policy.get_params(), None, np.random.SeedSequence(0))
     assert batch.n_steps == 0 and batch.rewards.shape == (0,) and batch.obs.shape == (0, 2)
     assert env.received == []
+
+
+class _NanAtSecondStep(gym.Env):
+    """Observations of 3 entries whose entry 1 is NaN from step 1 on (every observation that
+    env.step returns); Box or Discrete actions."""
+
+    def __init__(self, discrete: bool) -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+        self.action_space = (
+            gym.spaces.Discrete(2) if discrete else gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
+        )
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(3), {}
+
+    def step(self, action):
+        return np.array([0.0, np.nan, 0.0]), 1.0, False, False, {}
+
+
+@pytest.mark.parametrize("discrete", [False, True])
+def test_a_non_finite_observation_is_named_alike_for_both_policies(discrete):
+    # A Gaussian policy's episode runs in the core and a categorical one's in Python
+    # (sampling._SampleStepper); both say the same of the observation.
+    policy = (
+        hapg.CategoricalMLPPolicy(3, 2, (4,), seed=0)
+        if discrete
+        else hapg.GaussianMLPPolicy(3, 1, (4,), seed=0)
+    )
+    with pytest.raises(NonFiniteObservation) as raised:
+        rollout(_NanAtSecondStep(discrete), policy, 5, 10, policy.get_params(), None,
+                np.random.SeedSequence(0))  # fmt: skip
+    assert str(raised.value) == (
+        "the env returned an observation that is not finite (nan in its entry 1, at step 1 of "
+        "an episode); the simulation may have become unstable"
+    )
 
 
 def test_discrete_env_samples_int_actions():

@@ -2,8 +2,9 @@
 //! hapg's logger writes (hapg/logger.py).
 //!
 //! Each record of an event file carries the masked CRC-32C of its length and of its data.
-//! Python's standard library has no CRC-32C; tensorboardX computes it in Python, about 85 µs
-//! for one iteration's event, on a thread that holds the GIL meanwhile.
+//! Python's standard library has no CRC-32C; tensorboardX computes it in Python, 65 µs for an
+//! iteration's event of 424 bytes (the command is in hapg/logger.py), on a thread that holds
+//! the GIL meanwhile.
 
 /// The reflected Castagnoli polynomial.
 const POLY: u32 = 0x82F6_3B78;
@@ -29,8 +30,9 @@ const TABLE: [u32; 256] = {
     table
 };
 
-/// CRC-32C of `data`, a byte at a time (an event of a few hundred bytes takes about a
-/// microsecond).
+/// CRC-32C of `data`, a byte at a time: 1.1 µs for 424 bytes, the call from Python included
+/// (`python -m timeit -s "from hapg._core import masked_crc32c; d = bytes(424)"
+/// "masked_crc32c(d)"`).
 pub fn crc32c(data: &[u8]) -> u32 {
     let mut crc = !0u32;
     for &byte in data {

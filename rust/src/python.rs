@@ -60,13 +60,7 @@ fn array_arg<'py, T: Element + Copy>(
     let array = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
         let got = match obj.getattr("dtype") {
             Ok(dtype) => format!("an array of dtype {dtype}"),
-            Err(_) => format!(
-                "a {}",
-                obj.get_type()
-                    .name()
-                    .map(|n| n.to_string())
-                    .unwrap_or_default()
-            ),
+            Err(_) => format!("a {}", type_name(obj)),
         };
         PyValueError::new_err(format!(
             "{arg}: expected a numpy array of dtype {dtype_name}, got {got}"
@@ -130,10 +124,7 @@ fn number_arg(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<f64> {
     obj.extract::<f64>().map_err(|_| {
         PyValueError::new_err(format!(
             "{arg}: expected a real number, got a {}",
-            obj.get_type()
-                .name()
-                .map(|n| n.to_string())
-                .unwrap_or_default()
+            type_name(obj)
         ))
     })
 }
@@ -185,10 +176,7 @@ impl BitGenerator {
         let not_a_generator = || {
             PyValueError::new_err(format!(
                 "rng: expected a numpy.random.Generator, got {}",
-                rng.get_type()
-                    .name()
-                    .map(|n| n.to_string())
-                    .unwrap_or_default()
+                type_name(rng)
             ))
         };
         let bit_generator = rng
@@ -656,10 +644,12 @@ impl GaussianStepper {
     /// `step` does, then `env_step(action)` (the env's `step`, with Gymnasium's
     /// `(obs, reward, terminated, truncated, info)`), until `terminated` or `truncated`.
     /// Returns the rewards (float64, one a step), whether it ended by `terminated`, and the
-    /// seconds spent inside `env_step`. The loop runs here rather than in Python because its
-    /// bytecode was half the sampler's time outside the env on the small nets
-    /// (`python benchmarks/bench_sampling.py`). An observation that is not finite raises
-    /// `NonFiniteObservation`, naming the step; an error of `env_step` passes through as it is.
+    /// seconds spent inside `env_step`. The loop runs here rather than in Python: that saved
+    /// 0.3 µs a step outside the env on Reacher's net (two alternated runs each of `python
+    /// benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01 --probes 60000`).
+    /// An observation that is not finite raises `NonFiniteObservation`, naming the step (the
+    /// message is the one `hapg.sampling._check_observation` gives for other policies); an
+    /// error of `env_step` passes through as it is.
     fn episode<'py>(
         &mut self,
         py: Python<'py>,
@@ -748,21 +738,23 @@ impl GaussianStepper {
             Err(_) => self.obs.extend(array.to_owned_array().iter().copied()), // not contiguous
         }
         let kept = &self.obs[start..];
-        if let Some(step) = episode_step {
-            if let Some(entry) = kept.iter().position(|x| !x.is_finite()) {
-                let message = non_finite_message(kept[entry], entry, step);
-                self.obs.truncate(start);
-                return Err(NonFiniteObservation::new_err(message));
-            }
-        }
         let drawn = self.rng.draw(py, |uniform| {
             policy.policy.sample(&policy.theta, kept, &[1, d], uniform)
         });
         let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
             Ok(action) => action,
             Err(e) => {
+                // The core refuses a non-finite observation; in an episode it is named for
+                // the user here, once it has been refused (no second scan on every step).
+                let bad = kept.iter().position(|x| !x.is_finite());
+                let error = match (episode_step, bad) {
+                    (Some(step), Some(entry)) => {
+                        NonFiniteObservation::new_err(non_finite_message(kept[entry], entry, step))
+                    }
+                    _ => e,
+                };
                 self.obs.truncate(start); // nothing is kept for a refused observation
-                return Err(e);
+                return Err(error);
             }
         };
         // Written straight into a numpy-owned array: a Vec handed to numpy would bring a
@@ -823,15 +815,18 @@ fn step_result<'py>(result: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, 
 
 /// "a tuple of 4 items", "a str": for error messages about what an env returned.
 fn describe(obj: &Bound<'_, PyAny>) -> String {
-    let name = obj
-        .get_type()
-        .name()
-        .map(|n| n.to_string())
-        .unwrap_or_default();
     match obj.cast::<PyTuple>() {
         Ok(t) => format!("a tuple of {} items", t.len()),
-        Err(_) => format!("a {name}"),
+        Err(_) => format!("a {}", type_name(obj)),
     }
+}
+
+/// The name of `obj`'s type, for error messages.
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type()
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_default()
 }
 
 impl GaussianMLP {
