@@ -114,10 +114,37 @@ pub(crate) fn syrk_upper(
     subtract: bool,
     fill_row: impl FnMut(usize, &mut [f64]),
 ) {
-    syrk_upper_with(Kernel::best(), c, ldc, n, rows, subtract, fill_row);
+    let kernel = Kernel::best();
+    #[cfg(target_arch = "x86_64")]
+    if kernel == Kernel::Avx512 {
+        // SAFETY: Kernel::best found AVX-512F and FMA.
+        return unsafe { syrk_upper_avx512(c, ldc, n, rows, subtract, fill_row) };
+    }
+    syrk_upper_with(kernel, c, ldc, n, rows, subtract, fill_row);
+}
+
+/// [`syrk_upper_with`] and its AVX-512 kernel, with the packing and the tile sums compiled for
+/// AVX-512F too. They are element-wise, so their bits are the same; compiled without AVX they
+/// were 15 % of `perf record`'s samples of a 700 × 700 Cholesky, whose trailing updates are
+/// SYRKs of only 64 rows.
+///
+/// # Safety
+/// The CPU must support AVX-512F, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn syrk_upper_avx512(
+    c: &mut [f64],
+    ldc: usize,
+    n: usize,
+    rows: usize,
+    subtract: bool,
+    fill_row: impl FnMut(usize, &mut [f64]),
+) {
+    syrk_upper_with(Kernel::Avx512, c, ldc, n, rows, subtract, fill_row);
 }
 
 /// [`syrk_upper`] with the given kernel, which the CPU must support.
+#[inline(always)]
 fn syrk_upper_with(
     kernel: Kernel,
     c: &mut [f64],
@@ -190,6 +217,7 @@ fn syrk_upper_with(
 /// Adds (or subtracts) a tile's entries on or above the diagonal and inside `n × n` to `C`;
 /// the tile is column-major with `mr` rows.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn add_tile(
     c: &mut [f64],
     ldc: usize,
@@ -324,10 +352,25 @@ const NB: usize = 64;
 pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
     assert!(a.len() >= n * n, "cholesky: the matrix is too small");
     #[cfg(target_arch = "x86_64")]
+    if Kernel::best() == Kernel::Avx512 {
+        // SAFETY: AVX-512F and FMA were detected by Kernel::best.
+        return unsafe { cholesky_upper_avx512(a, n) };
+    }
+    #[cfg(target_arch = "x86_64")]
     if has_fma() {
         // SAFETY: AVX2 and FMA were detected just above.
         return unsafe { cholesky_upper_fma(a, n) };
     }
+    cholesky_blocks(a, n)
+}
+
+/// [`cholesky_blocks`] compiled for AVX-512F.
+///
+/// # Safety
+/// The CPU must support AVX-512F, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn cholesky_upper_avx512(a: &mut [f64], n: usize) -> bool {
     cholesky_blocks(a, n)
 }
 
@@ -373,24 +416,30 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
         // The panel, row-major (the block's rows l, the columns right of it), so that the
         // substitution runs along contiguous rows and the update reads it while writing the
         // trailing matrix of the same buffer: row_i = (A₁₂ row_i − Σ_{l<i} U[l, i] row_l) / U[i, i].
+        // Gathered column by column: each column's nb entries are contiguous in `a`, and
+        // the nb rows they go to stay in cache from one column to the next.
         panel.clear();
-        let src: &[f64] = a;
-        panel.extend((kb..block_end).flat_map(|l| (block_end..n).map(move |j| src[l + j * n])));
+        panel.resize(nb * rest, 0.0);
+        for (j, column) in a[block_end * n..].chunks_exact(n).take(rest).enumerate() {
+            for (l, x) in column[kb..block_end].iter().enumerate() {
+                panel[l * rest + j] = *x;
+            }
+        }
         for i in 0..nb {
             let (done, this) = panel.split_at_mut(i * rest);
             let this = &mut this[..rest];
-            for (l, row_l) in done.chunks_exact(rest).enumerate() {
-                let u_li = a[kb + l + (kb + i) * n];
-                for (x, y) in this.iter_mut().zip(row_l) {
-                    *x = (-u_li).mul_add(*y, *x);
-                }
-            }
+            let u_i = &a[kb + (kb + i) * n..kb + i + (kb + i) * n]; // U[kb.., kb + i]
+            subtract_rows(this, done, rest, u_i);
             let pivot = a[kb + i + (kb + i) * n];
             this.iter_mut().for_each(|x| *x /= pivot);
         }
-        for (l, row) in panel.chunks_exact(rest).enumerate() {
-            for (j, x) in row.iter().enumerate() {
-                a[kb + l + (block_end + j) * n] = *x;
+        for (j, column) in a[block_end * n..]
+            .chunks_exact_mut(n)
+            .take(rest)
+            .enumerate()
+        {
+            for (l, x) in column[kb..block_end].iter_mut().enumerate() {
+                *x = panel[l * rest + j];
             }
         }
         let trailing = &mut a[block_end + block_end * n..];
@@ -399,6 +448,38 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
         });
     }
     true
+}
+
+/// `this −= Σ_l u[l] · rows[l]`, for the `u.len()` rows of `rows` (each `width` long), as the
+/// fused chain `x ← x − u[l]·y` over `l` in order for each entry of `this`.
+///
+/// Each entry's chain stays in a register across the rows, so that `this` is read and written
+/// once rather than once a row (the panels of the Humanoid baseline's 700 × 700 Cholesky took
+/// 1.5 ms of its 4 that way, two loads and a store per multiply-add). The order of the
+/// operations on each entry is the same either way, and so are the bits
+/// (`cholesky_keeps_its_bits`). With the column-order gather of the panel, the factorization
+/// went from 4.63 to 4.14 ms (medians of 15 alternated calls against the loops before).
+#[inline(always)]
+fn subtract_rows(this: &mut [f64], rows: &[f64], width: usize, u: &[f64]) {
+    const W: usize = 32; // entries a chain block: 4 AVX-512 registers, 8 AVX2 ones
+    let full = width - width % W;
+    for start in (0..full).step_by(W) {
+        let chunk: &mut [f64; W] = (&mut this[start..start + W]).try_into().expect("W");
+        let mut acc = *chunk;
+        for (row, u_l) in rows.chunks_exact(width).zip(u) {
+            let y: &[f64; W] = row[start..start + W].try_into().expect("W entries");
+            for l in 0..W {
+                acc[l] = (-u_l).mul_add(y[l], acc[l]);
+            }
+        }
+        *chunk = acc;
+    }
+    let tail = &mut this[full..];
+    for (row, u_l) in rows.chunks_exact(width).zip(u) {
+        for (x, y) in tail.iter_mut().zip(&row[full..]) {
+            *x = (-u_l).mul_add(*y, *x);
+        }
+    }
 }
 
 /// Solves `UᵀU x = b` in place, given the factor of [`cholesky_upper`].
@@ -513,6 +594,27 @@ mod tests {
             }
         }
         a
+    }
+
+    /// The factor's bits on a matrix of several blocks, as the Cholesky first gave them
+    /// (commit 293bba7): a change of its loops that changes the order of any operation, and
+    /// with it the bits of every fit with more than [`NB`] features, fails here.
+    #[test]
+    fn cholesky_keeps_its_bits() {
+        let n = 2 * NB + 37;
+        let a = spd(n, 5);
+        let mut u = a.clone();
+        assert!(cholesky_upper(&mut u, n));
+        // FNV-1a over the bits of the upper triangle, column by column.
+        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+        for j in 0..n {
+            for i in 0..=j {
+                for byte in u[i + j * n].to_bits().to_le_bytes() {
+                    hash = (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
+                }
+            }
+        }
+        assert_eq!(hash, 0x3cec_cf93_a6bc_6e0e);
     }
 
     /// γ_k = k·ε/2 / (1 − k·ε/2), Higham's constant for k roundings (ε/2 the unit roundoff).
