@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hapg import _core
-from hapg._core import GaussianStepper
+from hapg._core import CategoricalStepper, GaussianStepper
 
 FloatArray = NDArray[np.float64]
 
@@ -387,6 +387,20 @@ class CategoricalMLPPolicy(_MLPPolicy):
         """An action per observation, by inverse CDF with one uniform draw from ``rng``'s bit
         generator each (drawn in the core)."""
         return self._core.sample(_as_observations(obs), rng)
+
+    def stepper(self, rng: np.random.Generator, capacity: int = 0) -> CategoricalStepper:
+        """The sampler's step, one core call per env step, for one rollout: what
+        :meth:`GaussianMLPPolicy.stepper` gives for a Gaussian policy.
+
+        ``stepper.step(obs)`` keeps the observation, draws the action (an int) that
+        :meth:`sample` would draw from ``rng`` at the policy's current θ, keeps it, and returns
+        it. ``stepper.take()`` returns the observations ``(n, obs_dim)`` and the actions
+        (int64 ``(n,)``) kept so far, and ``stepper.episode(env.step, obs, horizon)`` runs a
+        whole episode. ``capacity`` reserves room for that many steps.
+        """
+        if operator.index(capacity) < 0:
+            raise ValueError(f"capacity: expected 0 or more steps, got {capacity}")
+        return self._core.stepper(rng, capacity)
 
     def _init_args(self) -> tuple[Any, ...]:
         return (self.obs_dim, self.n_actions, self.hidden_sizes)

@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from hapg._core import GaussianStepper, NonFiniteObservation
+from hapg._core import CategoricalStepper, GaussianStepper, NonFiniteObservation
 from hapg.batch import Batch
 from hapg.policies import GaussianMLPPolicy, Policy
 
@@ -218,10 +218,10 @@ def rollout(
 
     space = env.action_space
     capacity = n_probes + horizon
-    # A Gaussian policy's episodes run in the core (GaussianStepper.episode): a step keeps the
-    # observation, draws the action, keeps it unclipped for the batch and gives the env the
-    # action clipped to its bounds. Other policies step in Python (_SampleStepper).
-    stepper: GaussianStepper | _SampleStepper
+    # The episodes run in the core (the steppers' episode): a step keeps the observation,
+    # draws the action and keeps it for the batch; a Gaussian policy's action is given to the
+    # env clipped to its bounds, a categorical one's as an int.
+    stepper: GaussianStepper | CategoricalStepper
     if isinstance(policy, GaussianMLPPolicy):
         if not isinstance(space, gym.spaces.Box):
             raise EnvError(f"a Gaussian policy needs a Box action space; the env's is {space}")
@@ -229,8 +229,11 @@ def rollout(
         high = np.asarray(space.high, dtype=np.float64)
         stepper = policy.stepper(noise_rng, low, high, capacity)
     else:
-        obs_dim = int(np.prod(env.observation_space.shape or (1,)))
-        stepper = _SampleStepper(policy, noise_rng, obs_dim, space, capacity)
+        if not isinstance(space, gym.spaces.Discrete):
+            raise EnvError(
+                f"a categorical policy needs a Discrete action space; the env's is {space}"
+            )
+        stepper = policy.stepper(noise_rng, capacity)
     rewards: list[NDArray[np.float64]] = []
     lengths: list[int] = []
     terminated_flags: list[bool] = []
@@ -263,66 +266,6 @@ def rollout(
         alphas=np.array(alphas) if direction is not None else None,
     )
     return batch, RolloutStats(env_seconds, time.perf_counter() - started)
-
-
-class _SampleStepper:
-    """What ``GaussianStepper.episode`` does, in Python, for a policy without a core stepper
-    (a categorical one): each step keeps the observation, draws the action with
-    ``policy.sample`` and keeps it, and the env is given that action."""
-
-    def __init__(
-        self,
-        policy: Policy,
-        rng: np.random.Generator,
-        obs_dim: int,
-        space: gym.Space[Any],
-        capacity: int,
-    ) -> None:
-        self.policy, self.rng, self.n = policy, rng, 0
-        self.obs = np.empty((capacity, obs_dim))
-        self.actions: NDArray[Any] = (
-            np.empty((capacity, space.shape[0]))
-            if isinstance(space, gym.spaces.Box)
-            else np.empty(capacity, dtype=np.int64)
-        )
-
-    def episode(
-        self, env_step: Callable[[Any], tuple[Any, ...]], obs: Any, horizon: int
-    ) -> tuple[NDArray[np.float64], bool, float]:
-        rewards: list[float] = []
-        env_seconds = 0.0
-        terminated = False
-        for h in range(horizon):
-            row = self.n + h
-            try:
-                self.obs[row] = obs
-                action = self.actions[row] = self.policy.sample(self.obs[row], self.rng)
-            except ValueError:
-                _check_observation(np.asarray(obs, dtype=np.float64).ravel(), h)  # NaN, inf
-                raise
-            t0 = time.perf_counter()
-            obs, reward, ended, cut, _ = env_step(action)
-            env_seconds += time.perf_counter() - t0
-            rewards.append(reward)
-            if ended or cut:
-                terminated = bool(ended)
-                break
-        self.n += len(rewards)
-        return np.array(rewards, dtype=np.float64), terminated, env_seconds
-
-    def take(self) -> tuple[NDArray[np.float64], NDArray[Any]]:
-        return self.obs[: self.n].copy(), self.actions[: self.n].copy()
-
-
-def _check_observation(obs: NDArray[np.float64], step: int) -> None:
-    # The core's GaussianStepper.episode gives the same message (non_finite_message in
-    # rust/src/python.rs); tests/test_sampling.py checks that the two agree.
-    bad = np.flatnonzero(~np.isfinite(obs))
-    if len(bad):
-        raise NonFiniteObservation(
-            f"the env returned an observation that is not finite ({obs[bad[0]]} in its entry "
-            f"{bad[0]}, at step {step} of an episode); the simulation may have become unstable"
-        )
 
 
 def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy) -> None:

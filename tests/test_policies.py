@@ -638,10 +638,12 @@ class ScriptedEnvStep:
     def __init__(self, observations, rewards, end=None, by="terminated"):
         self.observations, self.rewards, self.end, self.by = observations, rewards, end, by
         self.actions = []
+        self.action_types = []
 
     def __call__(self, action):
         h = len(self.actions)
-        self.actions.append(action.copy())
+        self.actions.append(np.copy(action))
+        self.action_types.append(type(action))
         ended = h == self.end
         flags = (ended, False) if self.by == "terminated" else (False, np.bool_(ended))
         return self.observations[h + 1], self.rewards[h], *flags, {}
@@ -670,6 +672,77 @@ def test_an_episode_steps_the_env_as_the_python_loop_does():
         np.testing.assert_array_equal(got_rewards, np.array(rewards[:length], dtype=np.float64))
         assert terminated is (by == "terminated")
         assert 0.0 <= env_seconds < 1.0
+
+
+def test_the_categorical_stepper_draws_as_sample_does_and_keeps_the_steps():
+    policy = CategoricalMLPPolicy(3, 4, (5,), seed=1)
+    observations = np.random.default_rng(7).standard_normal((40, 3))
+    reference, rng = np.random.default_rng(3), np.random.default_rng(3)
+    stepper = policy.stepper(rng, capacity=2)  # grows past its capacity
+    expected = []
+    for row, obs in enumerate(observations):
+        if row == 20:  # θ as it is at the step
+            policy.set_params(policy.get_params() + 0.5)
+        want = policy.sample(obs, reference)
+        got = stepper.step(obs)
+        assert type(got) is int and got == want
+        expected.append(want)
+    assert len(set(expected)) > 1  # the draws are not all one action
+    assert len(stepper) == 40
+    kept_obs, kept_actions = stepper.take()
+    np.testing.assert_array_equal(kept_obs, observations)
+    assert kept_actions.dtype == np.int64
+    np.testing.assert_array_equal(kept_actions, np.array(expected))
+    assert len(stepper) == 0 and stepper.take()[0].shape == (0, 3)
+    stepper.step(observations[0].astype(np.float32))  # kept as float64
+    np.testing.assert_array_equal(stepper.take()[0][0], observations[0].astype(np.float32))
+
+
+def test_the_categorical_stepper_rejects_bad_arguments_and_keeps_nothing_for_them():
+    policy = CategoricalMLPPolicy(3, 2, (), seed=0)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="rng"):
+        policy.stepper(0)
+    with pytest.raises(ValueError, match="capacity"):
+        policy.stepper(rng, -1)
+    with pytest.raises(MemoryError, match="capacity: no memory for"):
+        policy.stepper(rng, capacity=2**62)
+    stepper = policy.stepper(rng)
+    with pytest.raises(ValueError, match="obs: expected one observation"):
+        stepper.step(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="obs: entries must be finite"):
+        stepper.step(np.array([0.0, np.nan, 0.0]))
+    assert len(stepper) == 0
+
+
+def test_a_categorical_episode_steps_the_env_as_the_python_loop_does():
+    # The env is given each action as an int, the one policy.sample draws from the same
+    # generator, and the steps are kept as they were by the Python loop this replaced.
+    policy = CategoricalMLPPolicy(3, 3, (5,), seed=1)
+    observations = np.random.default_rng(7).standard_normal((8, 3))
+    rewards = [1.5, np.float32(0.25), np.float64(-2.0), 3, 0.5, 0.125, 7.0]
+    for end, by, horizon in ((4, "terminated", 7), (2, "truncated", 7), (None, "", 6)):
+        reference, rng = np.random.default_rng(3), np.random.default_rng(3)
+        env_step = ScriptedEnvStep(observations, rewards, end, by)
+        stepper = policy.stepper(rng)
+        got_rewards, terminated, env_seconds = stepper.episode(env_step, observations[0], horizon)
+        length = horizon if end is None else end + 1
+        want = [policy.sample(o, reference) for o in observations[:length]]
+        assert env_step.action_types == [int] * length
+        np.testing.assert_array_equal(np.array(env_step.actions), want)
+        kept_obs, kept_actions = stepper.take()
+        np.testing.assert_array_equal(kept_obs, observations[:length])
+        np.testing.assert_array_equal(kept_actions, want)
+        np.testing.assert_array_equal(got_rewards, np.array(rewards[:length], dtype=np.float64))
+        assert terminated is (by == "terminated")
+        assert 0.0 <= env_seconds < 1.0
+    # A NaN observation after two good steps: named with its step and entry, and not kept.
+    obs, bad = np.zeros(3), np.array([0.0, 0.0, np.nan])
+    steps = ScriptedEnvStep(np.array([obs, obs, bad, obs]), [1.0, 1.0, 1.0], end=None)
+    stepper = policy.stepper(np.random.default_rng(0))
+    with pytest.raises(hapg._core.NonFiniteObservation, match=r"\(nan in its entry 2, at step 2 "):
+        stepper.episode(steps, obs, 4)
+    assert len(stepper) == 2
 
 
 def test_an_episode_names_what_the_env_returned_wrong_and_passes_its_errors_through():

@@ -429,8 +429,8 @@ class _NanAtSecondStep(gym.Env):
 
 @pytest.mark.parametrize("discrete", [False, True])
 def test_a_non_finite_observation_is_named_alike_for_both_policies(discrete):
-    # A Gaussian policy's episode runs in the core and a categorical one's in Python
-    # (sampling._SampleStepper); both say the same of the observation.
+    # Both policies' episodes run in the core, through their own steppers; both say the same
+    # of the observation, in the words hapg.sampling has always used.
     policy = (
         hapg.CategoricalMLPPolicy(3, 2, (4,), seed=0)
         if discrete

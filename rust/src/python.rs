@@ -574,10 +574,6 @@ policy_methods!(GaussianMLP, {
                 .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
             (me.policy.obs_dim(), me.act_dim)
         };
-        let reserved = |width: usize| -> PyResult<Vec<f64>> {
-            let what = format!("{capacity} steps of {width} values");
-            allocated(capacity.saturating_mul(width), "capacity", &what)
-        };
         let bound = |arg: &str, b: &Bound<'_, PyAny>| -> PyResult<Vec<f64>> {
             let (array, shape) = array_arg::<f64>(arg, "float64", b)?;
             if shape != [act_dim] {
@@ -598,16 +594,133 @@ policy_methods!(GaussianMLP, {
         }
         Ok(GaussianStepper {
             policy: slf.clone().unbind(),
-            rng: BitGenerator::of(rng)?,
+            kept: Observations::new(rng, obs_dim, capacity)?,
             low,
             high,
-            obs: reserved(obs_dim)?,
-            actions: reserved(act_dim)?,
-            obs_dim,
+            actions: reserved(capacity, act_dim)?,
             act_dim,
         })
     }
 });
+
+/// Room for `capacity` steps of `width` values, or a MemoryError naming `capacity`.
+fn reserved<T>(capacity: usize, width: usize) -> PyResult<Vec<T>> {
+    let what = format!("{capacity} steps of {width} values");
+    allocated(capacity.saturating_mul(width), "capacity", &what)
+}
+
+/// What the steppers of both policies keep for one rollout: the generator the actions are
+/// drawn from, and the observations, a row a step.
+struct Observations {
+    rng: BitGenerator,
+    rows: Vec<f64>,
+    obs_dim: usize,
+}
+
+impl Observations {
+    fn new(rng: &Bound<'_, PyAny>, obs_dim: usize, capacity: usize) -> PyResult<Self> {
+        Ok(Observations {
+            rng: BitGenerator::of(rng)?,
+            rows: reserved(capacity, obs_dim)?,
+            obs_dim,
+        })
+    }
+
+    /// Keeps `obs` (a float64 `(obs_dim,)` array; other dtypes are converted) as a new row,
+    /// and returns where the row starts.
+    fn keep<'py>(&mut self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<usize> {
+        let converted;
+        let obs = if obs.cast::<PyArrayDyn<f64>>().is_ok() {
+            obs
+        } else {
+            let numpy = PyModule::import(py, intern!(py, "numpy"))?;
+            converted = numpy
+                .getattr(intern!(py, "asarray"))?
+                .call1((obs, intern!(py, "float64")))?;
+            &converted
+        };
+        let d = self.obs_dim;
+        let (array, shape) = array_arg::<f64>("obs", "float64", obs)?;
+        if shape != [d] {
+            return Err(PyValueError::new_err(format!(
+                "obs: expected one observation of shape ({d},), got {shape:?}"
+            )));
+        }
+        // The observation is copied at once, with the GIL held, so it skips rust-numpy's
+        // borrow tracking (a lookup in a table shared by every extension, twice a step).
+        let start = self.rows.len();
+        // SAFETY: the slice is read with the GIL held and copied before anything else runs,
+        // and hapg holds no mutable borrow of an observation.
+        match unsafe { array.as_slice() } {
+            Ok(values) => self.rows.extend_from_slice(values),
+            Err(_) => self.rows.extend(array.to_owned_array().iter().copied()), // not contiguous
+        }
+        Ok(start)
+    }
+
+    /// Drops the row kept at `start`, whose draw failed with `error` (nothing is kept for a
+    /// refused observation), and returns the error to raise. The core refuses an observation
+    /// that is not finite; in an episode (`episode_step` is the step's index) it is named
+    /// here, once refused, as a `NonFiniteObservation` (no second scan on every step).
+    fn refuse(&mut self, start: usize, episode_step: Option<usize>, error: PyErr) -> PyErr {
+        let row = &self.rows[start..];
+        let error = match (episode_step, row.iter().position(|x| !x.is_finite())) {
+            (Some(step), Some(entry)) => {
+                NonFiniteObservation::new_err(non_finite_message(row[entry], entry, step))
+            }
+            _ => error,
+        };
+        self.rows.truncate(start);
+        error
+    }
+
+    fn len(&self) -> usize {
+        self.rows.len() / self.obs_dim
+    }
+
+    /// The rows kept, `(n, obs_dim)`, as a new array; none are kept afterwards.
+    fn take<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n = self.len();
+        let rows = Array2::from_shape_vec((n, self.obs_dim), std::mem::take(&mut self.rows))
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok(rows.into_pyarray(py))
+    }
+}
+
+/// One episode from its first observation `obs`: for each step `h` up to `horizon`,
+/// `keep_and_draw(obs, h)` keeps the step and gives the env's action, then `env_step(action)`
+/// (the env's `step`, with Gymnasium's `(obs, reward, terminated, truncated, info)`), until
+/// `terminated` or `truncated`. Returns the rewards (float64, one a step), whether it ended by
+/// `terminated`, and the seconds spent inside `env_step`. The loop runs here rather than in
+/// Python: that saved 0.3 µs a step outside the env on Reacher's net (two alternated runs
+/// each of `python benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01
+/// --probes 60000`). An error of `env_step` passes through as it is.
+fn run_episode<'py>(
+    py: Python<'py>,
+    env_step: &Bound<'py, PyAny>,
+    obs: &Bound<'py, PyAny>,
+    horizon: usize,
+    mut keep_and_draw: impl FnMut(&Bound<'py, PyAny>, usize) -> PyResult<Bound<'py, PyAny>>,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, bool, f64)> {
+    let mut obs = obs.clone();
+    let mut rewards = allocated::<f64>(horizon.min(1 << 16), "horizon", "the rewards")?;
+    let mut env_seconds = 0.0;
+    let mut terminated = false;
+    for h in 0..horizon {
+        let action = keep_and_draw(&obs, h)?;
+        let started = Instant::now();
+        let result = env_step.call1((action,))?;
+        env_seconds += started.elapsed().as_secs_f64();
+        let (next_obs, reward, ended, cut) = step_result(&result)?;
+        rewards.push(reward);
+        if ended || cut {
+            terminated = ended;
+            break;
+        }
+        obs = next_obs;
+    }
+    Ok((rewards.into_pyarray(py), terminated, env_seconds))
+}
 
 /// The sampler's per-step work for one rollout of a Gaussian policy, in one call a step: it
 /// keeps each observation, draws the action exactly as `GaussianMLP.sample` does (with the
@@ -618,12 +731,10 @@ policy_methods!(GaussianMLP, {
 #[pyclass(module = "hapg._core")]
 pub struct GaussianStepper {
     policy: Py<GaussianMLP>,
-    rng: BitGenerator,
+    kept: Observations,
     low: Vec<f64>,
     high: Vec<f64>,
-    obs: Vec<f64>,
     actions: Vec<f64>,
-    obs_dim: usize,
     act_dim: usize,
 }
 
@@ -640,16 +751,10 @@ impl GaussianStepper {
         self.keep_and_draw(py, obs, None)
     }
 
-    /// One episode from its first observation `obs`: for each step up to `horizon`, what
-    /// `step` does, then `env_step(action)` (the env's `step`, with Gymnasium's
-    /// `(obs, reward, terminated, truncated, info)`), until `terminated` or `truncated`.
-    /// Returns the rewards (float64, one a step), whether it ended by `terminated`, and the
-    /// seconds spent inside `env_step`. The loop runs here rather than in Python: that saved
-    /// 0.3 µs a step outside the env on Reacher's net (two alternated runs each of `python
-    /// benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01 --probes 60000`).
-    /// An observation that is not finite raises `NonFiniteObservation`, naming the step (the
-    /// message is the one `hapg.sampling._check_observation` gives for other policies); an
-    /// error of `env_step` passes through as it is.
+    /// One episode of `env_step` from its first observation `obs`, each step as `step` does
+    /// it, the env given the clipped action: see `run_episode`. Returns the rewards, whether
+    /// the episode ended by `terminated`, and the seconds inside `env_step`. An observation
+    /// that is not finite raises `NonFiniteObservation`, naming the step.
     fn episode<'py>(
         &mut self,
         py: Python<'py>,
@@ -657,29 +762,14 @@ impl GaussianStepper {
         obs: &Bound<'py, PyAny>,
         horizon: usize,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool, f64)> {
-        let mut obs = obs.clone();
-        let mut rewards = allocated::<f64>(horizon.min(1 << 16), "horizon", "the rewards")?;
-        let mut env_seconds = 0.0;
-        let mut terminated = false;
-        for h in 0..horizon {
-            let action = self.keep_and_draw(py, &obs, Some(h))?;
-            let started = Instant::now();
-            let result = env_step.call1((action,))?;
-            env_seconds += started.elapsed().as_secs_f64();
-            let (next_obs, reward, ended, cut) = step_result(&result)?;
-            rewards.push(reward);
-            if ended || cut {
-                terminated = ended;
-                break;
-            }
-            obs = next_obs;
-        }
-        Ok((rewards.into_pyarray(py), terminated, env_seconds))
+        run_episode(py, env_step, obs, horizon, |obs, h| {
+            Ok(self.keep_and_draw(py, obs, Some(h))?.into_any())
+        })
     }
 
     /// The steps kept so far.
     fn __len__(&self) -> usize {
-        self.obs.len() / self.obs_dim
+        self.kept.len()
     }
 
     /// The observations `(n, obs_dim)` and unclipped actions `(n, act_dim)` kept, as new
@@ -689,73 +779,35 @@ impl GaussianStepper {
         &mut self,
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
-        let n = self.obs.len() / self.obs_dim;
-        let obs = Array2::from_shape_vec((n, self.obs_dim), std::mem::take(&mut self.obs))
-            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let n = self.kept.len();
         let actions = Array2::from_shape_vec((n, self.act_dim), std::mem::take(&mut self.actions))
             .map_err(|e| PyValueError::new_err(e.to_string()))?;
-        Ok((obs.into_pyarray(py), actions.into_pyarray(py)))
+        Ok((self.kept.take(py)?, actions.into_pyarray(py)))
     }
 }
 
 impl GaussianStepper {
-    /// What `step` does. In an episode (`episode_step` is the step's index) an observation
-    /// that is not finite is a `NonFiniteObservation` that names the step and the entry.
+    /// What `step` does; in an episode, `episode_step` is the step's index.
     fn keep_and_draw<'py>(
         &mut self,
         py: Python<'py>,
         obs: &Bound<'py, PyAny>,
         episode_step: Option<usize>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let converted;
-        let obs = if obs.cast::<PyArrayDyn<f64>>().is_ok() {
-            obs
-        } else {
-            let numpy = PyModule::import(py, intern!(py, "numpy"))?;
-            converted = numpy
-                .getattr(intern!(py, "asarray"))?
-                .call1((obs, intern!(py, "float64")))?;
-            &converted
-        };
         let policy = self
             .policy
             .try_borrow(py)
             .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
-        let d = self.obs_dim;
-        let (array, shape) = array_arg::<f64>("obs", "float64", obs)?;
-        if shape != [d] {
-            return Err(PyValueError::new_err(format!(
-                "obs: expected one observation of shape ({d},), got {shape:?}"
-            )));
-        }
-        // The observation is copied at once, with the GIL held, so it skips rust-numpy's
-        // borrow tracking (a lookup in a table shared by every extension, twice a step).
-        let start = self.obs.len();
-        // SAFETY: the slice is read with the GIL held and copied before anything else runs,
-        // and hapg holds no mutable borrow of an observation.
-        match unsafe { array.as_slice() } {
-            Ok(values) => self.obs.extend_from_slice(values),
-            Err(_) => self.obs.extend(array.to_owned_array().iter().copied()), // not contiguous
-        }
-        let kept = &self.obs[start..];
-        let drawn = self.rng.draw(py, |uniform| {
-            policy.policy.sample(&policy.theta, kept, &[1, d], uniform)
+        let start = self.kept.keep(py, obs)?;
+        let row = &self.kept.rows[start..];
+        let drawn = self.kept.rng.draw(py, |uniform| {
+            policy
+                .policy
+                .sample(&policy.theta, row, &[1, row.len()], uniform)
         });
         let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
             Ok(action) => action,
-            Err(e) => {
-                // The core refuses a non-finite observation; in an episode it is named for
-                // the user here, once it has been refused (no second scan on every step).
-                let bad = kept.iter().position(|x| !x.is_finite());
-                let error = match (episode_step, bad) {
-                    (Some(step), Some(entry)) => {
-                        NonFiniteObservation::new_err(non_finite_message(kept[entry], entry, step))
-                    }
-                    _ => e,
-                };
-                self.obs.truncate(start); // nothing is kept for a refused observation
-                return Err(error);
-            }
+            Err(e) => return Err(self.kept.refuse(start, episode_step, e)),
         };
         // Written straight into a numpy-owned array: a Vec handed to numpy would bring a
         // second Python object, its owner, every step.
@@ -768,6 +820,87 @@ impl GaussianStepper {
         );
         self.actions.extend_from_slice(&action);
         Ok(clipped)
+    }
+}
+
+/// The sampler's per-step work for one rollout of a categorical policy, as `GaussianStepper`
+/// does it for a Gaussian one: each step keeps the observation, draws the action exactly as
+/// `CategoricalMLP.sample` does, keeps it, and gives it to the env as an int.
+#[pyclass(module = "hapg._core")]
+pub struct CategoricalStepper {
+    policy: Py<CategoricalMLP>,
+    kept: Observations,
+    actions: Vec<i64>,
+}
+
+#[pymethods]
+impl CategoricalStepper {
+    /// Keeps `obs` (a float64 `(obs_dim,)` array; other dtypes are converted), draws its
+    /// action, keeps it, and returns it. A non-finite observation is a ValueError, and
+    /// nothing is kept for it.
+    fn step(&mut self, py: Python<'_>, obs: &Bound<'_, PyAny>) -> PyResult<i64> {
+        self.keep_and_draw(py, obs, None)
+    }
+
+    /// One episode of `env_step` from its first observation `obs`, each step as `step` does
+    /// it: see `GaussianStepper.episode`.
+    fn episode<'py>(
+        &mut self,
+        py: Python<'py>,
+        env_step: &Bound<'py, PyAny>,
+        obs: &Bound<'py, PyAny>,
+        horizon: usize,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool, f64)> {
+        run_episode(py, env_step, obs, horizon, |obs, h| {
+            Ok(self
+                .keep_and_draw(py, obs, Some(h))?
+                .into_pyobject(py)?
+                .into_any())
+        })
+    }
+
+    /// The steps kept so far.
+    fn __len__(&self) -> usize {
+        self.kept.len()
+    }
+
+    /// The observations `(n, obs_dim)` and the actions (int64 `(n,)`) kept, as new arrays;
+    /// the stepper is empty afterwards.
+    #[allow(clippy::type_complexity)]
+    fn take<'py>(
+        &mut self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i64>>)> {
+        let actions = std::mem::take(&mut self.actions).into_pyarray(py);
+        Ok((self.kept.take(py)?, actions))
+    }
+}
+
+impl CategoricalStepper {
+    /// What `step` does; in an episode, `episode_step` is the step's index.
+    fn keep_and_draw(
+        &mut self,
+        py: Python<'_>,
+        obs: &Bound<'_, PyAny>,
+        episode_step: Option<usize>,
+    ) -> PyResult<i64> {
+        let policy = self
+            .policy
+            .try_borrow(py)
+            .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
+        let start = self.kept.keep(py, obs)?;
+        let row = &self.kept.rows[start..];
+        let drawn = self.kept.rng.draw(py, |uniform| {
+            policy
+                .policy
+                .sample(&policy.theta, row, &[1, row.len()], uniform)
+        });
+        let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
+            Ok(picks) => picks[0] as i64,
+            Err(e) => return Err(self.kept.refuse(start, episode_step, e)),
+        };
+        self.actions.push(action);
+        Ok(action)
     }
 }
 
@@ -910,6 +1043,25 @@ policy_methods!(CategoricalMLP, {
             best[0].into_pyobject(py)?.into_any()
         } else {
             best.into_pyarray(py).into_any()
+        })
+    }
+
+    /// A stepper for one rollout (see `CategoricalStepper`): it draws from `rng`, and reserves
+    /// room for `capacity` steps (a hint: it grows past it).
+    fn stepper(
+        slf: &Bound<'_, Self>,
+        rng: &Bound<'_, PyAny>,
+        capacity: usize,
+    ) -> PyResult<CategoricalStepper> {
+        let obs_dim = slf
+            .try_borrow()
+            .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?
+            .policy
+            .obs_dim();
+        Ok(CategoricalStepper {
+            policy: slf.clone().unbind(),
+            kept: Observations::new(rng, obs_dim, capacity)?,
+            actions: reserved(capacity, 1)?,
         })
     }
 
@@ -1091,6 +1243,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<GaussianMLP>()?;
     m.add_class::<CategoricalMLP>()?;
     m.add_class::<GaussianStepper>()?;
+    m.add_class::<CategoricalStepper>()?;
     m.add(
         "NonFiniteObservation",
         m.py().get_type::<NonFiniteObservation>(),
