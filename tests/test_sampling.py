@@ -551,6 +551,13 @@ def test_a_gaussian_policy_on_discrete_actions_is_an_env_error():
         rollout(env, policy, 10, 10, policy.get_params(), None, np.random.SeedSequence(0))
 
 
+def test_a_categorical_policy_on_box_actions_is_an_env_error():
+    env = gym.make("Pendulum-v1")  # Box(1,) actions
+    policy = hapg.CategoricalMLPPolicy(3, 2, (4,), seed=0)
+    with pytest.raises(EnvError, match="a categorical policy needs a Discrete action space"):
+        rollout(env, policy, 10, 10, policy.get_params(), None, np.random.SeedSequence(0))
+
+
 def test_a_refused_or_closed_sampler_says_so():
     import gc
 
