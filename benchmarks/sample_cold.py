@@ -107,7 +107,7 @@ def between_env_steps(env_id: str) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description="A stepper's step, hot and after other work.")
     parser.add_argument("--env", default=None, help="a MuJoCo env id (default: memory traffic)")
     args = parser.parse_args()
     if args.env is None:

@@ -573,7 +573,9 @@ def test_the_stepper_draws_as_sample_does_keeps_the_steps_and_clips():
     assert len(stepper) == 0 and stepper.take()[0].shape == (0, 3)
     # A float32 observation (an env of float32 observations) is kept as float64.
     stepper.step(observations[0].astype(np.float32))
-    np.testing.assert_array_equal(stepper.take()[0][0], observations[0].astype(np.float32))
+    kept = stepper.take()[0]
+    assert kept.dtype == np.float64
+    np.testing.assert_array_equal(kept[0], observations[0].astype(np.float32))
 
 
 def test_the_stepper_rejects_bad_arguments_and_keeps_nothing_for_them():
@@ -695,7 +697,9 @@ def test_the_categorical_stepper_draws_as_sample_does_and_keeps_the_steps():
     np.testing.assert_array_equal(kept_actions, np.array(expected))
     assert len(stepper) == 0 and stepper.take()[0].shape == (0, 3)
     stepper.step(observations[0].astype(np.float32))  # kept as float64
-    np.testing.assert_array_equal(stepper.take()[0][0], observations[0].astype(np.float32))
+    kept = stepper.take()[0]
+    assert kept.dtype == np.float64
+    np.testing.assert_array_equal(kept[0], observations[0].astype(np.float32))
 
 
 def test_the_categorical_stepper_rejects_bad_arguments_and_keeps_nothing_for_them():
@@ -717,7 +721,9 @@ def test_the_categorical_stepper_rejects_bad_arguments_and_keeps_nothing_for_the
 
 def test_a_categorical_episode_steps_the_env_as_the_python_loop_does():
     # The env is given each action as an int, the one policy.sample draws from the same
-    # generator, and the steps are kept as they were by the Python loop this replaced.
+    # generator, and each step is kept. (After an error the steps before it stay kept, where
+    # the Python loop this replaced kept nothing of the episode: the sampler drops the
+    # stepper then, so a batch is the same either way.)
     policy = CategoricalMLPPolicy(3, 3, (5,), seed=1)
     observations = np.random.default_rng(7).standard_normal((8, 3))
     rewards = [1.5, np.float32(0.25), np.float64(-2.0), 3, 0.5, 0.125, 7.0]

@@ -551,6 +551,42 @@ def test_a_gaussian_policy_on_discrete_actions_is_an_env_error():
         rollout(env, policy, 10, 10, policy.get_params(), None, np.random.SeedSequence(0))
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_categorical_rollout_is_the_python_loop_it_replaced():
+    # The loop that sampling._SampleStepper ran, written out with rollout's seeds: the
+    # batch of the core's CategoricalStepper must be the same to the bit.
+    env = gym.make("CartPole-v1")
+    policy = hapg.CategoricalMLPPolicy(4, 2, (8,), seed=3)
+    seed_seq = np.random.SeedSequence(11)
+    batch, _ = rollout(env, policy, 200, 300, policy.get_params(), None, seed_seq)
+    env_ss, _, noise_ss, _ = (
+        np.random.SeedSequence(seed_seq.entropy, spawn_key=(*seed_seq.spawn_key, i))
+        for i in range(4)
+    )
+    rng = np.random.Generator(np.random.PCG64(noise_ss))
+    reset_seed: int | None = int(env_ss.generate_state(1)[0])
+    obs_rows, actions, rewards, lengths = [], [], [], []
+    while sum(lengths) < 300:
+        obs, _ = env.reset(seed=reset_seed)
+        reset_seed = None
+        steps = 0
+        while steps < 200:  # the horizon
+            obs_rows.append(np.asarray(obs, dtype=np.float64))
+            actions.append(policy.sample(obs_rows[-1], rng))
+            obs, reward, terminated, truncated, _ = env.step(actions[-1])
+            rewards.append(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+        lengths.append(steps)
+    assert len(lengths) > 3  # several episodes, so that resets are covered
+    np.testing.assert_array_equal(batch.obs, np.array(obs_rows))
+    assert batch.actions.dtype == np.int64
+    np.testing.assert_array_equal(batch.actions, np.array(actions))
+    np.testing.assert_array_equal(batch.rewards, np.array(rewards, dtype=np.float64))
+    np.testing.assert_array_equal(batch.lengths, np.array(lengths))
+
+
 def test_a_categorical_policy_on_box_actions_is_an_env_error():
     env = gym.make("Pendulum-v1")  # Box(1,) actions
     policy = hapg.CategoricalMLPPolicy(3, 2, (4,), seed=0)

@@ -4,8 +4,8 @@
 //! dtypes here and everything else in the core, runs batched math with the GIL released, and
 //! returns new numpy arrays. Every [`Error`] becomes a `ValueError` that names the argument.
 //! One observation keeps the GIL (releasing it costs more than the forward pass), and so do
-//! `sample` and the sampler's `GaussianStepper`, which draw from a numpy `Generator` while
-//! holding its lock.
+//! `sample` and the sampler's steppers (`GaussianStepper`, `CategoricalStepper`), which draw
+//! from a numpy `Generator` while holding its lock.
 
 use crate::batch::{
     check_continuous_actions, check_discrete_actions, CategoricalPolicy, GaussianPolicy, Params,
@@ -605,7 +605,10 @@ policy_methods!(GaussianMLP, {
 
 /// Room for `capacity` steps of `width` values, or a MemoryError naming `capacity`.
 fn reserved<T>(capacity: usize, width: usize) -> PyResult<Vec<T>> {
-    let what = format!("{capacity} steps of {width} values");
+    let what = match width {
+        1 => format!("{capacity} steps"),
+        _ => format!("{capacity} steps of {width} values"),
+    };
     allocated(capacity.saturating_mul(width), "capacity", &what)
 }
 
@@ -794,11 +797,15 @@ impl GaussianStepper {
         obs: &Bound<'py, PyAny>,
         episode_step: Option<usize>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let policy = self
-            .policy
-            .try_borrow(py)
-            .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
+        // The observation first: converting one that is not an array runs Python code, which
+        // must not find the policy borrowed.
         let start = self.kept.keep(py, obs)?;
+        let Ok(policy) = self.policy.try_borrow(py) else {
+            self.kept.rows.truncate(start);
+            return Err(PyRuntimeError::new_err(
+                "the policy is being changed elsewhere",
+            ));
+        };
         let row = &self.kept.rows[start..];
         let drawn = self.kept.rng.draw(py, |uniform| {
             policy
@@ -884,11 +891,15 @@ impl CategoricalStepper {
         obs: &Bound<'_, PyAny>,
         episode_step: Option<usize>,
     ) -> PyResult<i64> {
-        let policy = self
-            .policy
-            .try_borrow(py)
-            .map_err(|_| PyRuntimeError::new_err("the policy is being changed elsewhere"))?;
+        // The observation first: converting one that is not an array runs Python code, which
+        // must not find the policy borrowed.
         let start = self.kept.keep(py, obs)?;
+        let Ok(policy) = self.policy.try_borrow(py) else {
+            self.kept.rows.truncate(start);
+            return Err(PyRuntimeError::new_err(
+                "the policy is being changed elsewhere",
+            ));
+        };
         let row = &self.kept.rows[start..];
         let drawn = self.kept.rng.draw(py, |uniform| {
             policy

@@ -49,7 +49,13 @@ impl Kernel {
     fn best() -> Kernel {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+            // Every feature that the AVX-512 builds enable, or that rustc takes avx512f to
+            // imply (AVX2, FMA, F16C), is checked: a CPU with AVX-512F has them all, but a
+            // hypervisor may mask any one of them.
+            if std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("f16c")
+                && has_fma()
+            {
                 return Kernel::Avx512;
             }
             if has_fma() {
@@ -117,19 +123,19 @@ pub(crate) fn syrk_upper(
     let kernel = Kernel::best();
     #[cfg(target_arch = "x86_64")]
     if kernel == Kernel::Avx512 {
-        // SAFETY: Kernel::best found AVX-512F and FMA.
+        // SAFETY: Kernel::best found AVX-512F, AVX2, FMA and F16C.
         return unsafe { syrk_upper_avx512(c, ldc, n, rows, subtract, fill_row) };
     }
     syrk_upper_with(kernel, c, ldc, n, rows, subtract, fill_row);
 }
 
 /// [`syrk_upper_with`] and its AVX-512 kernel, with the packing and the tile sums compiled for
-/// AVX-512F too. They are element-wise, so their bits are the same; compiled without AVX they
-/// were 15 % of `perf record`'s samples of a 700 × 700 Cholesky, whose trailing updates are
-/// SYRKs of only 64 rows.
+/// AVX-512F too. They are element-wise, so their bits are the same. They weigh most in the
+/// Cholesky's trailing updates, SYRKs of only [`NB`] rows, where each tile sum is added for
+/// 64 multiply-adds an entry rather than thousands.
 ///
 /// # Safety
-/// The CPU must support AVX-512F, AVX2 and FMA.
+/// The CPU must support AVX-512F, AVX2, FMA and F16C (which rustc takes avx512f to imply).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn syrk_upper_avx512(
@@ -353,7 +359,7 @@ pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
     assert!(a.len() >= n * n, "cholesky: the matrix is too small");
     #[cfg(target_arch = "x86_64")]
     if Kernel::best() == Kernel::Avx512 {
-        // SAFETY: AVX-512F and FMA were detected by Kernel::best.
+        // SAFETY: Kernel::best found AVX-512F, AVX2, FMA and F16C.
         return unsafe { cholesky_upper_avx512(a, n) };
     }
     #[cfg(target_arch = "x86_64")]
@@ -367,7 +373,7 @@ pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
 /// [`cholesky_blocks`] compiled for AVX-512F.
 ///
 /// # Safety
-/// The CPU must support AVX-512F, AVX2 and FMA.
+/// The CPU must support AVX-512F, AVX2, FMA and F16C (which rustc takes avx512f to imply).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn cholesky_upper_avx512(a: &mut [f64], n: usize) -> bool {
@@ -454,13 +460,13 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
 /// fused chain `x ← x − u[l]·y` over `l` in order for each entry of `this`.
 ///
 /// Each entry's chain stays in a register across the rows, so that `this` is read and written
-/// once rather than once a row (the panels of the Humanoid baseline's 700 × 700 Cholesky took
-/// 1.5 ms of its 4 that way, two loads and a store per multiply-add). The order of the
-/// operations on each entry is the same either way, and so are the bits
-/// (`cholesky_keeps_its_bits`). With the column-order gather of the panel, the factorization
-/// went from 4.63 to 4.14 ms (medians of 15 alternated calls against the loops before).
+/// once rather than once a row (one load a multiply-add, against two loads and a store). The
+/// order of the operations on each entry is the same either way, and so are the bits
+/// (`cholesky_keeps_its_bits`). The fits' times before and after are in
+/// benchmarks/results_baseline_fit.txt.
 #[inline(always)]
 fn subtract_rows(this: &mut [f64], rows: &[f64], width: usize, u: &[f64]) {
+    debug_assert!(width > 0 && this.len() == width && rows.len() == u.len() * width);
     const W: usize = 32; // entries a chain block: 4 AVX-512 registers, 8 AVX2 ones
     let full = width - width % W;
     for start in (0..full).step_by(W) {
@@ -596,25 +602,41 @@ mod tests {
         a
     }
 
-    /// The factor's bits on a matrix of several blocks, as the Cholesky first gave them
-    /// (commit 293bba7): a change of its loops that changes the order of any operation, and
-    /// with it the bits of every fit with more than [`NB`] features, fails here.
+    /// The factor's bits on a matrix of several blocks, as the Cholesky gave them at commit
+    /// 293bba7 (this test, run on that commit's ridge.rs, printed the hash), from every build
+    /// of it that this CPU runs: a change of its loops that changes the order of any operation,
+    /// and with it the bits of every fit with more than [`NB`] features, fails here.
     #[test]
     fn cholesky_keeps_its_bits() {
-        let n = 2 * NB + 37;
+        let n = 2 * NB + 37; // two full blocks and a part; panels with and without a tail
         let a = spd(n, 5);
-        let mut u = a.clone();
-        assert!(cholesky_upper(&mut u, n));
-        // FNV-1a over the bits of the upper triangle, column by column.
-        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
-        for j in 0..n {
-            for i in 0..=j {
-                for byte in u[i + j * n].to_bits().to_le_bytes() {
-                    hash = (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
-                }
+        type Factor = fn(&mut [f64], usize) -> bool;
+        let mut builds: Vec<(&str, Factor)> = vec![("portable", cholesky_blocks)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_fma() {
+                // SAFETY: AVX2 and FMA were detected just above.
+                builds.push(("avx2", |a, n| unsafe { cholesky_upper_fma(a, n) }));
+            }
+            if Kernel::best() == Kernel::Avx512 {
+                // SAFETY: Kernel::best found AVX-512F, AVX2, FMA and F16C.
+                builds.push(("avx512", |a, n| unsafe { cholesky_upper_avx512(a, n) }));
             }
         }
-        assert_eq!(hash, 0x3cec_cf93_a6bc_6e0e);
+        for (build, factor) in builds {
+            let mut u = a.clone();
+            assert!(factor(&mut u, n), "{build}");
+            // FNV-1a over the bits of the upper triangle, column by column.
+            let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+            for j in 0..n {
+                for i in 0..=j {
+                    for byte in u[i + j * n].to_bits().to_le_bytes() {
+                        hash = (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
+                    }
+                }
+            }
+            assert_eq!(hash, 0x3cec_cf93_a6bc_6e0e, "{build}");
+        }
     }
 
     /// γ_k = k·ε/2 / (1 − k·ε/2), Higham's constant for k roundings (ε/2 the unit roundoff).
