@@ -113,8 +113,8 @@ fn tanh_slice_avx512(values: &mut [f64]) {
 /// do the same operations in the same order (no fused multiply-adds), so they agree bit for bit.
 pub fn tanh_in_place(values: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
+    if crate::cpu::has_avx512() {
+        // SAFETY: the CPU supports AVX-512F and what it implies (cpu::has_avx512).
         unsafe { tanh_slice_avx512(values) };
         return;
     }
@@ -202,13 +202,13 @@ fn tanh_fma_slice_avx512(values: &mut [f64]) {
 /// Every path has the same bits (the fused operations round once on every CPU).
 pub fn tanh_fma_in_place(values: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
+    if crate::cpu::has_avx512() {
+        // SAFETY: the CPU supports AVX-512F and what it implies (cpu::has_avx512).
         unsafe { tanh_fma_slice_avx512(values) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if crate::cpu::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA, checked just above.
         unsafe { tanh_fma_slice_avx2(values) };
         return;

@@ -132,8 +132,7 @@ pub(crate) fn gemm_add_bt(c: &mut [f64], a: &[f64], m: usize, b: &[f64], n: usiz
 fn blocked_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("fma")
-            && (std::is_x86_feature_detected!("avx2") || std::is_x86_feature_detected!("avx512f"))
+        crate::cpu::has_avx2_fma()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -162,14 +161,14 @@ fn blocked(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
         view(&copy, a.rows, a.cols)
     };
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX-512F and FMA, checked just above; `gemm` checked that
-        // `c` holds `(a.rows, b.cols)` and the views check their own bounds.
+    if crate::cpu::has_avx512() {
+        // SAFETY: the CPU supports AVX-512F and what it implies (cpu::has_avx512); `gemm`
+        // checked that `c` holds `(a.rows, b.cols)` and the views check their own bounds.
         unsafe { avx512::blocked(c, &a, b, out) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if crate::cpu::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA, checked just above; the shapes as above.
         unsafe { avx2::blocked(c, &a, b, out) };
         return;
@@ -604,13 +603,13 @@ fn gemv(y: &mut [f64], a: &View<'_>, x: &View<'_>) {
         run::<true, false>(y, a, x);
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
+    if crate::cpu::has_avx512() {
+        // SAFETY: the CPU supports AVX-512F and what it implies (cpu::has_avx512).
         unsafe { run_avx512(y, a, x) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if crate::cpu::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA, checked just above.
         unsafe { run_avx2(y, a, x) };
         return;
@@ -689,8 +688,8 @@ fn gemm_few(c: &mut [f64], a: &View<'_>, b: &View<'_>, out: Output) {
         kernel(c, a, b, out);
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
+    if crate::cpu::has_avx512() {
+        // SAFETY: the CPU supports AVX-512F and what it implies (cpu::has_avx512).
         unsafe { kernel_avx512(c, a, b, out) };
         return;
     }

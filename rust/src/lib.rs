@@ -17,6 +17,7 @@
 pub mod activation;
 pub mod baseline;
 pub mod batch;
+mod cpu;
 pub mod crc32c;
 pub mod error;
 mod gemm;

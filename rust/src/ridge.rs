@@ -49,16 +49,10 @@ impl Kernel {
     fn best() -> Kernel {
         #[cfg(target_arch = "x86_64")]
         {
-            // Every feature that the AVX-512 builds enable, or that rustc takes avx512f to
-            // imply (AVX2, FMA, F16C), is checked: a CPU with AVX-512F has them all, but a
-            // hypervisor may mask any one of them.
-            if std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("f16c")
-                && has_fma()
-            {
+            if crate::cpu::has_avx512() {
                 return Kernel::Avx512;
             }
-            if has_fma() {
+            if crate::cpu::has_avx2_fma() {
                 return Kernel::Avx2;
             }
         }
@@ -69,7 +63,7 @@ impl Kernel {
     fn runs_here(self) -> bool {
         match self {
             Kernel::Scalar => true,
-            Kernel::Avx2 => has_fma(),
+            Kernel::Avx2 => crate::cpu::has_avx2_fma(),
             Kernel::Avx512 => Kernel::best() == Kernel::Avx512,
         }
     }
@@ -94,18 +88,6 @@ impl Kernel {
 
 /// The largest tile of any kernel, for the tile buffer.
 const TILE_MAX: usize = 16 * 12;
-
-/// Whether the AVX2 kernel runs on this CPU (the Cholesky's own loops are compiled for it too).
-fn has_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
 
 /// `C[i, j] ±= Σ_k X[k, i] X[k, j]` for `i ≤ j < n`, subtracting when `subtract`.
 ///
@@ -363,7 +345,7 @@ pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
         return unsafe { cholesky_upper_avx512(a, n) };
     }
     #[cfg(target_arch = "x86_64")]
-    if has_fma() {
+    if crate::cpu::has_avx2_fma() {
         // SAFETY: AVX2 and FMA were detected just above.
         return unsafe { cholesky_upper_fma(a, n) };
     }
@@ -495,7 +477,7 @@ pub(crate) fn cholesky_solve(u: &[f64], n: usize, x: &mut [f64]) {
         "cholesky_solve: shapes do not match"
     );
     #[cfg(target_arch = "x86_64")]
-    if has_fma() {
+    if crate::cpu::has_avx2_fma() {
         // SAFETY: AVX2 and FMA were detected just above.
         return unsafe { substitutions_fma(u, n, x) };
     }
@@ -614,7 +596,7 @@ mod tests {
         let mut builds: Vec<(&str, Factor)> = vec![("portable", cholesky_blocks)];
         #[cfg(target_arch = "x86_64")]
         {
-            if has_fma() {
+            if crate::cpu::has_avx2_fma() {
                 // SAFETY: AVX2 and FMA were detected just above.
                 builds.push(("avx2", |a, n| unsafe { cholesky_upper_fma(a, n) }));
             }
