@@ -719,6 +719,26 @@ def test_the_categorical_stepper_rejects_bad_arguments_and_keeps_nothing_for_the
     assert len(stepper) == 0
 
 
+@pytest.mark.parametrize("discrete", [False, True])
+def test_a_stepper_keeps_float32_observations_as_their_float64_widening(discrete):
+    # Widened in the core, contiguous or not, and drawn from as the float64 copy is.
+    policy = CategoricalMLPPolicy(3, 2, (4,), seed=0) if discrete else GaussianMLPPolicy(3, 2, (4,))
+    args = () if discrete else (-np.ones(2), np.ones(2))
+    obs32 = np.array([0.1, -2.5, 3.0e-8], dtype=np.float32)
+    wide = np.zeros(6, dtype=np.float32)
+    wide[::2] = obs32
+    stepper = policy.stepper(np.random.default_rng(4), *args)
+    reference = policy.stepper(np.random.default_rng(4), *args)
+    for obs in (obs32, wide[::2]):
+        np.testing.assert_array_equal(stepper.step(obs), reference.step(obs32.astype(np.float64)))
+    kept = stepper.take()[0]
+    assert kept.dtype == np.float64
+    np.testing.assert_array_equal(kept, np.stack([obs32.astype(np.float64)] * 2))
+    with pytest.raises(ValueError, match=r"obs: expected one observation of shape \(3,\)"):
+        stepper.step(np.zeros((2, 3), dtype=np.float32))
+    assert len(stepper) == 0
+
+
 def test_a_categorical_episode_steps_the_env_as_the_python_loop_does():
     # The env is given each action as an int, the one policy.sample draws from the same
     # generator, and each step is kept. (After an error the steps before it stay kept, where

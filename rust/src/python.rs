@@ -632,6 +632,23 @@ impl Observations {
     /// Keeps `obs` (a float64 `(obs_dim,)` array; other dtypes are converted) as a new row,
     /// and returns where the row starts.
     fn keep<'py>(&mut self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<usize> {
+        let start = self.rows.len();
+        // The observation is copied at once, with the GIL held, so it skips rust-numpy's
+        // borrow tracking (a lookup in a table shared by every extension, twice a step).
+        // SAFETY (both `as_slice` calls): the slice is read with the GIL held and copied
+        // before anything else runs, and hapg holds no mutable borrow of an observation.
+        if let Ok(array) = obs.cast::<PyArrayDyn<f32>>() {
+            // A float32 observation (Gymnasium's classic-control envs give them) is widened
+            // here, exactly as numpy.asarray(obs, float64) would, without that call each step.
+            self.check_shape(array.shape())?;
+            match unsafe { array.as_slice() } {
+                Ok(values) => self.rows.extend(values.iter().map(|&x| f64::from(x))),
+                Err(_) => self
+                    .rows
+                    .extend(array.to_owned_array().iter().map(|&x| f64::from(x))),
+            }
+            return Ok(start);
+        }
         let converted;
         let obs = if obs.cast::<PyArrayDyn<f64>>().is_ok() {
             obs
@@ -642,23 +659,23 @@ impl Observations {
                 .call1((obs, intern!(py, "float64")))?;
             &converted
         };
-        let d = self.obs_dim;
         let (array, shape) = array_arg::<f64>("obs", "float64", obs)?;
-        if shape != [d] {
-            return Err(PyValueError::new_err(format!(
-                "obs: expected one observation of shape ({d},), got {shape:?}"
-            )));
-        }
-        // The observation is copied at once, with the GIL held, so it skips rust-numpy's
-        // borrow tracking (a lookup in a table shared by every extension, twice a step).
-        let start = self.rows.len();
-        // SAFETY: the slice is read with the GIL held and copied before anything else runs,
-        // and hapg holds no mutable borrow of an observation.
+        self.check_shape(&shape)?;
         match unsafe { array.as_slice() } {
             Ok(values) => self.rows.extend_from_slice(values),
             Err(_) => self.rows.extend(array.to_owned_array().iter().copied()), // not contiguous
         }
         Ok(start)
+    }
+
+    fn check_shape(&self, shape: &[usize]) -> PyResult<()> {
+        let d = self.obs_dim;
+        if shape != [d] {
+            return Err(PyValueError::new_err(format!(
+                "obs: expected one observation of shape ({d},), got {shape:?}"
+            )));
+        }
+        Ok(())
     }
 
     /// Drops the row kept at `start`, whose draw failed with `error` (nothing is kept for a
