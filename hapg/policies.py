@@ -334,7 +334,7 @@ class GaussianMLPPolicy(_MLPPolicy):
 
         Against a numpy row write and a call to :meth:`sample` per step, it looks up the
         generator and the bounds once per rollout, and the episode's loop runs in the core
-        (``benchmarks/bench_sampling.py`` times the loop's parts).
+        (``benchmarks/profile_iteration.py`` times the rollout outside ``env.step``).
         """
         if operator.index(capacity) < 0:
             raise ValueError(f"capacity: expected 0 or more steps, got {capacity}")

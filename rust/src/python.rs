@@ -632,38 +632,39 @@ impl Observations {
     /// Keeps `obs` (a float64 `(obs_dim,)` array; other dtypes are converted) as a new row,
     /// and returns where the row starts.
     fn keep<'py>(&mut self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<usize> {
+        if let Ok(array) = obs.cast::<PyArrayDyn<f64>>() {
+            return self.keep_array(array);
+        }
+        // A float32 observation (Gymnasium's classic-control envs give them) is widened here,
+        // exactly as numpy.asarray(obs, float64) would, without that call each step.
+        if let Ok(array) = obs.cast::<PyArrayDyn<f32>>() {
+            return self.keep_array(array);
+        }
+        let numpy = PyModule::import(py, intern!(py, "numpy"))?;
+        let converted = numpy
+            .getattr(intern!(py, "asarray"))?
+            .call1((obs, intern!(py, "float64")))?;
+        let (array, _) = array_arg::<f64>("obs", "float64", &converted)?;
+        self.keep_array(&array)
+    }
+
+    /// [`Observations::keep`] for a numpy array of `T`, widened to float64.
+    fn keep_array<T: Element + Copy + Into<f64>>(
+        &mut self,
+        array: &Bound<'_, PyArrayDyn<T>>,
+    ) -> PyResult<usize> {
+        self.check_shape(array.shape())?;
         let start = self.rows.len();
         // The observation is copied at once, with the GIL held, so it skips rust-numpy's
         // borrow tracking (a lookup in a table shared by every extension, twice a step).
-        // SAFETY (both `as_slice` calls): the slice is read with the GIL held and copied
-        // before anything else runs, and hapg holds no mutable borrow of an observation.
-        if let Ok(array) = obs.cast::<PyArrayDyn<f32>>() {
-            // A float32 observation (Gymnasium's classic-control envs give them) is widened
-            // here, exactly as numpy.asarray(obs, float64) would, without that call each step.
-            self.check_shape(array.shape())?;
-            match unsafe { array.as_slice() } {
-                Ok(values) => self.rows.extend(values.iter().map(|&x| f64::from(x))),
-                Err(_) => self
-                    .rows
-                    .extend(array.to_owned_array().iter().map(|&x| f64::from(x))),
-            }
-            return Ok(start);
-        }
-        let converted;
-        let obs = if obs.cast::<PyArrayDyn<f64>>().is_ok() {
-            obs
-        } else {
-            let numpy = PyModule::import(py, intern!(py, "numpy"))?;
-            converted = numpy
-                .getattr(intern!(py, "asarray"))?
-                .call1((obs, intern!(py, "float64")))?;
-            &converted
-        };
-        let (array, shape) = array_arg::<f64>("obs", "float64", obs)?;
-        self.check_shape(&shape)?;
+        // SAFETY: the slice is read with the GIL held and copied before anything else runs,
+        // and hapg holds no mutable borrow of an observation.
         match unsafe { array.as_slice() } {
-            Ok(values) => self.rows.extend_from_slice(values),
-            Err(_) => self.rows.extend(array.to_owned_array().iter().copied()), // not contiguous
+            Ok(values) => self.rows.extend(values.iter().map(|&x| x.into())),
+            // not contiguous
+            Err(_) => self
+                .rows
+                .extend(array.to_owned_array().iter().map(|&x| x.into())),
         }
         Ok(start)
     }
