@@ -35,6 +35,7 @@ from typing import Any
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
 from hapg.config import RunConfig
 from hapg.presets import make_config, settings_for, task_name
+from hapg.sampling import UNGUARDED_EXIT, worker_context, worker_exit_reason
 from hapg.summaries import STOPPED_NAME, summary_path, write_summary
 
 BACKENDS = ("local", "ray")
@@ -375,11 +376,11 @@ def _run_local(
         finally:
             hapg.set_num_threads(threads)
         return results
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    context = worker_context()
     results = []
     queue = collections.deque(jobs)
     while True:  # a new pool after one whose process died, until the queue is empty
-        broken = _run_pool(queue, n_processes, method, report, results)
+        broken = _run_pool(queue, n_processes, context, report, results)
         if not broken:
             return results
 
@@ -387,7 +388,7 @@ def _run_local(
 def _run_pool(
     queue: collections.deque[Job],
     n_processes: int,
-    method: str,
+    context: Any,
     report: Callable[[JobResult], JobResult],
     results: list[JobResult],
 ) -> bool:
@@ -398,9 +399,7 @@ def _run_pool(
     the others, which the pool stopped (each saved its checkpoint on the pool's SIGTERM, so a
     re-run of the study resumes them). The caller goes on with a new pool.
     """
-    with ProcessPoolExecutor(
-        n_processes, mp_context=mp.get_context(method), initializer=_ignore_stops
-    ) as pool:
+    with ProcessPoolExecutor(n_processes, mp_context=context, initializer=_ignore_stops) as pool:
         # At most one job per process is ever submitted: the pool moves submitted jobs into
         # its call queue ahead of time, where a Ctrl-C can no longer cancel them, and its
         # workers would start them after the interrupt.
@@ -428,6 +427,7 @@ def _run_pool(
                     try:
                         result = future.result()
                     except BrokenProcessPool:
+                        _refuse_an_unguarded_script(pool)
                         broken = True
                         result = JobResult(
                             job.label, "failed", run_dir=str(job.run_dir),
@@ -449,6 +449,17 @@ def _run_pool(
                         os.kill(process.pid, signal.SIGINT)
             raise
     return broken
+
+
+def _refuse_an_unguarded_script(pool: ProcessPoolExecutor) -> None:
+    """A RuntimeError if the pool broke because its processes found the main script unguarded
+    (see hapg.sampling.worker_context): every new pool would break the same way. The pool's
+    processes are read from its ``_processes``, a private attribute that CPython has had since
+    the executor was added; without it, the pool counts as broken by a crash."""
+    processes = getattr(pool, "_processes", None) or {}
+    if any(p.exitcode == UNGUARDED_EXIT for p in processes.values()):
+        reason = worker_exit_reason(UNGUARDED_EXIT, in_process="run the study with jobs=1")
+        raise RuntimeError(f"a study's job process ended: {reason}")
 
 
 def _run_ray(

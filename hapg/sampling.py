@@ -29,8 +29,10 @@ thread pool is sized to one thread.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import pickle
 import signal
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -294,6 +296,42 @@ def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy)
     made.close()
 
 
+def worker_context() -> Any:
+    """The multiprocessing context that hapg's worker processes start in: ``forkserver`` where
+    it exists, else ``spawn``.
+
+    Both start a worker by importing the main script afresh. A script that trains at the top
+    level, without ``if __name__ == "__main__":``, would then start training again inside each
+    worker, and multiprocessing would stop it there with a long traceback that does not name
+    the cause. Called inside such an import, this ends the worker at once with
+    :data:`UNGUARDED_EXIT`, which the main process's error then explains
+    (:func:`worker_exit_reason`).
+    """
+    if getattr(mp.current_process(), "_inheriting", False):  # multiprocessing's own test
+        os._exit(UNGUARDED_EXIT)
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    return mp.get_context(method)
+
+
+# The exit code of a worker that found itself importing an unguarded main script: EX_CONFIG
+# of sysexits.h, a code that neither a signal nor an uncaught Python error gives.
+UNGUARDED_EXIT = 78
+
+
+def worker_exit_reason(exitcode: int | None, in_process: str = "pass workers=0") -> str:
+    """Why a worker process that ended with ``exitcode`` ended, for an error message;
+    ``in_process`` says how to run without worker processes."""
+    if exitcode == UNGUARDED_EXIT:
+        script = getattr(sys.modules.get("__main__"), "__file__", None) or "the main script"
+        return (
+            f"it imported {script}, which starts training when it is imported: train under "
+            f'`if __name__ == "__main__":` (see the getting-started guide), or {in_process}'
+        )
+    if exitcode is not None and exitcode < 0:
+        return f"it was killed by signal {-exitcode}"
+    return f"its exit code was {exitcode}"
+
+
 class WorkerError(RuntimeError):
     """A worker process failed; the message carries its traceback."""
 
@@ -360,8 +398,7 @@ class Sampler:
         if workers == 0:
             self._local_env = make_env(env, horizon)
             return
-        method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-        ctx: Any = mp.get_context(method)  # type: ignore[assignment]
+        ctx = worker_context()
         for _ in range(workers):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker_main, args=(child, env, horizon, policy), daemon=True)
@@ -376,8 +413,12 @@ class Sampler:
         try:
             status, payload = conn.recv()
         except EOFError:
+            proc = self._procs[self._conns.index(conn)] if conn in self._conns else None
+            if proc is not None:
+                proc.join(timeout=5.0)
+            reason = worker_exit_reason(proc.exitcode if proc is not None else None)
             self.close()
-            self._closed_by = "a sampler worker exited unexpectedly"
+            self._closed_by = f"a sampler worker exited unexpectedly ({reason})"
             raise WorkerError(self._closed_by) from None
         if status == "error":
             self.close()

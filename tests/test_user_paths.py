@@ -67,6 +67,41 @@ def test_module_id_form_in_train_evaluate_and_compare(tmp_path):
     assert "no_such_module" in missing.stderr
 
 
+@pytest.mark.parametrize(
+    "script, advice",
+    [
+        (
+            "import hapg\n"
+            "hapg.REINFORCE('Pendulum-v1', verbose=0, workers=2, batch_size=50).learn(100)\n",
+            "or pass workers=0",
+        ),
+        (
+            "from hapg.compare import plan_study, run_study\n"
+            "study = plan_study(['Pendulum-v1'], ['reinforce'], [0, 1], 'study',\n"
+            "                   total_steps=100, settings={'batch_size': 50})\n"
+            "run_study(study, jobs=2)\n",
+            "or run the study with jobs=1",
+        ),
+    ],
+    ids=["sampler", "study"],
+)
+def test_a_script_that_trains_without_a_main_guard_is_told_so(tmp_path, script, advice):
+    """Worker processes import the main script again; one that trains at its top level used
+    to end in multiprocessing's traceback from each worker and a bare "exited unexpectedly"
+    (a study's jobs all failed as if they had crashed)."""
+    import subprocess
+
+    path = tmp_path / "train.py"
+    path.write_text(script)
+    ran = subprocess.run([os.sys.executable, str(path)], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=300)  # fmt: skip
+    assert ran.returncode == 1
+    last = ran.stderr.strip().splitlines()[-1]
+    assert f"imported {path}, which starts training when it is imported" in last, ran.stderr
+    assert 'if __name__ == "__main__":' in last and advice in last
+    assert "bootstrapping phase" not in ran.stderr  # multiprocessing's own message is not shown
+
+
 def test_an_env_without_a_time_limit_asks_for_a_horizon():
     from hapg.sampling import EnvError
 
