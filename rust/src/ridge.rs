@@ -38,9 +38,11 @@ enum Kernel {
     /// ran at 18 GFLOP/s, and 12 × 4, which spills one accumulator, no faster; `cargo test
     /// --release ridge::timing -- --ignored --nocapture`.)
     Avx2,
-    /// 16 × 12 tiles: 24 accumulators of 8 lanes, two row vectors and a broadcast, 27 of the
-    /// 32 AVX-512 registers. On a CPU with full-width AVX-512 pipes (AMD Zen 5, Intel's
-    /// server cores) each instruction does twice the AVX2 one's work.
+    /// 24 × 8 tiles: 24 accumulators of 8 lanes, three row vectors and a broadcast, 28 of
+    /// the 32 AVX-512 registers; three loads of the rows and eight broadcasts per 24 FMAs. On
+    /// a CPU with full-width AVX-512 pipes (AMD Zen 5, Intel's server cores) each instruction
+    /// does twice the AVX2 one's work. 8 divides 24, so the tiles' columns are read from the
+    /// rows' panels and X is packed once (the 16 × 12 tile this replaced packed it twice).
     Avx512,
 }
 
@@ -81,13 +83,13 @@ impl Kernel {
     fn tile(self) -> (usize, usize) {
         match self {
             Kernel::Scalar | Kernel::Avx2 => (8, 6),
-            Kernel::Avx512 => (16, 12),
+            Kernel::Avx512 => (24, 8),
         }
     }
 }
 
 /// The largest tile of any kernel, for the tile buffer.
-const TILE_MAX: usize = 16 * 12;
+const TILE_MAX: usize = 24 * 8;
 
 /// `C[i, j] ±= Σ_k X[k, i] X[k, j]` for `i ≤ j < n`, subtracting when `subtract`.
 ///
@@ -154,11 +156,13 @@ fn syrk_upper_with(
         return;
     }
     let (mr, nr) = kernel.tile();
-    // X's rows are packed twice per block: in panels of mr columns for the tiles' rows and
-    // of nr columns for their columns. Panel p of width W holds X[k0 + k, p·W + r] at
-    // (p·kc + k)·W + r, with zeros past column n.
+    // X's rows are packed per block in panels of mr columns for the tiles' rows: panel p
+    // holds X[k0 + k, p·mr + r] at (p·kc + k)·mr + r, with zeros past column n. When nr
+    // divides mr, a tile's columns are read from those panels too, nr of a panel's mr at
+    // stride mr; otherwise X is packed a second time, in panels of nr columns.
+    let shared = mr % nr == 0;
     let width = n.div_ceil(mr) * mr;
-    let width_b = n.div_ceil(nr) * nr;
+    let width_b = if shared { 0 } else { n.div_ceil(nr) * nr };
     let block_rows = KC.min(rows);
     // Every packed entry that a kernel reads is set first, in the block that reads it.
     let mut packed_a = Scratch::unset(width * block_rows);
@@ -181,25 +185,59 @@ fn syrk_upper_with(
             let i_end = (i_block + MC).min(n);
             // Column tiles with an entry on or above the diagonal for some row of the block.
             for j0 in (i_block / nr * nr..n).step_by(nr) {
-                let b = &packed_b[(j0 / nr) * kc * nr..][..kc * nr];
+                // The tile's columns: entry (k, j) at b[k·ldb + j].
+                let (b, ldb) = if shared {
+                    let start = (j0 / mr) * kc * mr + j0 % mr;
+                    (&packed_a[start..start + (kc - 1) * mr + nr], mr)
+                } else {
+                    (&packed_b[(j0 / nr) * kc * nr..][..kc * nr], nr)
+                };
                 for i0 in (i_block..i_end.min(j0 + nr)).step_by(mr) {
                     let a = &packed_a[(i0 / mr) * kc * mr..][..kc * mr];
+                    // A tile inside C and wholly above its diagonal (its last row before its
+                    // first column) is added to C from the registers, a column's mr entries
+                    // at a time; the others go through `tile`, entry by entry.
+                    let inside = i0 + mr <= j0 + 1 && j0 + nr <= n;
+                    let onto = if inside && kernel != Kernel::Scalar {
+                        let last = i0 + mr - 1 + (j0 + nr - 1) * ldc;
+                        assert!(last < c.len(), "syrk: a tile outside C");
+                        Some(Onto {
+                            c: c[i0 + j0 * ldc..].as_mut_ptr(),
+                            ldc,
+                            subtract,
+                        })
+                    } else {
+                        None
+                    };
                     match kernel {
-                        Kernel::Scalar => scalar_kernel(kc, mr, nr, a, b, tile),
+                        Kernel::Scalar => scalar_kernel(kc, mr, nr, a, b, ldb, tile),
                         // SAFETY: the assertion above checked that the CPU runs the kernel;
-                        // `a`, `b` and `tile` hold kc·mr, kc·nr and mr·nr values.
+                        // `a` and `tile` hold kc·mr and mr·nr values, `b` (kc − 1)·ldb + nr,
+                        // and an `onto` tile's mr × nr entries at ldc apart are inside C
+                        // (asserted).
                         #[cfg(target_arch = "x86_64")]
-                        Kernel::Avx2 => unsafe { avx2::kernel(kc, a, b, tile) },
+                        Kernel::Avx2 => unsafe { avx2::kernel(kc, a, b, ldb, tile, onto) },
                         #[cfg(target_arch = "x86_64")]
-                        Kernel::Avx512 => unsafe { avx512::kernel(kc, a, b, tile) },
+                        Kernel::Avx512 => unsafe { avx512::kernel(kc, a, b, ldb, tile, onto) },
                         #[cfg(not(target_arch = "x86_64"))]
                         _ => unreachable!("only the scalar kernel exists off x86-64"),
                     }
-                    add_tile(c, ldc, n, i0, j0, mr, tile, subtract);
+                    if onto.is_none() {
+                        add_tile(c, ldc, n, i0, j0, mr, tile, subtract);
+                    }
                 }
             }
         }
     }
+}
+
+/// Where a kernel adds its tile straight onto `C`: the tile's first entry, `C`'s leading
+/// dimension, and whether it subtracts. Each entry becomes `entry ± sum`, as in [`add_tile`].
+#[derive(Clone, Copy)]
+struct Onto {
+    c: *mut f64,
+    ldc: usize,
+    subtract: bool,
 }
 
 /// Adds (or subtracts) a tile's entries on or above the diagonal and inside `n × n` to `C`;
@@ -230,11 +268,19 @@ fn add_tile(
 }
 
 /// The register tile without SIMD, for CPUs without AVX2 and FMA: the same fused chain.
-/// `tile[j·mr + i] = Σ_k a[k·mr + i] · b[k·nr + j]`.
-fn scalar_kernel(kc: usize, mr: usize, nr: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
+/// `tile[j·mr + i] = Σ_k a[k·mr + i] · b[k·ldb + j]`.
+fn scalar_kernel(
+    kc: usize,
+    mr: usize,
+    nr: usize,
+    a: &[f64],
+    b: &[f64],
+    ldb: usize,
+    tile: &mut [f64],
+) {
     tile.fill(0.0);
     for k in 0..kc {
-        let (a_k, b_k) = (&a[k * mr..][..mr], &b[k * nr..][..nr]);
+        let (a_k, b_k) = (&a[k * mr..][..mr], &b[k * ldb..][..nr]);
         for (sums, b_kj) in tile.chunks_exact_mut(mr).zip(b_k) {
             for (s, a_ki) in sums.iter_mut().zip(a_k) {
                 *s = a_ki.mul_add(*b_kj, *s);
@@ -245,28 +291,52 @@ fn scalar_kernel(kc: usize, mr: usize, nr: usize, a: &[f64], b: &[f64], tile: &m
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
+    use super::Onto;
     use std::arch::x86_64::*;
 
     const MR: usize = 8;
     const NR: usize = 6;
 
-    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·NR + j]`: an 8 × 6 tile in 12 registers.
+    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·ldb + j]`: an 8 × 6 tile in 12 registers; with
+    /// `onto`, the sums are added to (or subtracted from) C there instead.
     ///
     /// # Safety
-    /// The CPU must support AVX2 and FMA.
+    /// The CPU must support AVX2 and FMA; `onto`'s MR × NR entries must be inside C.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
-        assert!(a.len() >= kc * MR && b.len() >= kc * NR && tile.len() >= MR * NR);
+    pub(super) unsafe fn kernel(
+        kc: usize,
+        a: &[f64],
+        b: &[f64],
+        ldb: usize,
+        tile: &mut [f64],
+        onto: Option<Onto>,
+    ) {
+        assert!(a.len() >= kc * MR && b.len() >= (kc - 1) * ldb + NR && tile.len() >= MR * NR);
         let (a, b) = (a.as_ptr(), b.as_ptr());
         let mut acc = [[_mm256_setzero_pd(); 2]; NR];
         for k in 0..kc {
             let a0 = _mm256_loadu_pd(a.add(k * MR));
             let a1 = _mm256_loadu_pd(a.add(k * MR + 4));
             for (j, sums) in acc.iter_mut().enumerate() {
-                let b_kj = _mm256_broadcast_sd(&*b.add(k * NR + j));
+                let b_kj = _mm256_broadcast_sd(&*b.add(k * ldb + j));
                 sums[0] = _mm256_fmadd_pd(a0, b_kj, sums[0]);
                 sums[1] = _mm256_fmadd_pd(a1, b_kj, sums[1]);
             }
+        }
+        if let Some(Onto { c, ldc, subtract }) = onto {
+            for (j, sums) in acc.iter().enumerate() {
+                let column = c.add(j * ldc);
+                for (h, sum) in sums.iter().enumerate() {
+                    let entries = _mm256_loadu_pd(column.add(4 * h));
+                    let updated = if subtract {
+                        _mm256_sub_pd(entries, *sum)
+                    } else {
+                        _mm256_add_pd(entries, *sum)
+                    };
+                    _mm256_storeu_pd(column.add(4 * h), updated);
+                }
+            }
+            return;
         }
         let out = tile.as_mut_ptr();
         for (j, sums) in acc.iter().enumerate() {
@@ -278,33 +348,62 @@ mod avx2 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
+    use super::Onto;
     use std::arch::x86_64::*;
 
-    const MR: usize = 16;
-    const NR: usize = 12;
+    const MR: usize = 24;
+    const NR: usize = 8;
 
-    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·NR + j]`: a 16 × 12 tile in 24 registers.
+    /// `tile[j·MR + i] = Σ_k a[k·MR + i] · b[k·ldb + j]`: a 24 × 8 tile in 24 registers; with
+    /// `onto`, the sums are added to (or subtracted from) C there instead.
     ///
     /// # Safety
-    /// The CPU must support AVX-512F and FMA.
+    /// The CPU must support AVX-512F and FMA; `onto`'s MR × NR entries must be inside C.
     #[target_feature(enable = "avx512f,fma")]
-    pub(super) unsafe fn kernel(kc: usize, a: &[f64], b: &[f64], tile: &mut [f64]) {
-        assert!(a.len() >= kc * MR && b.len() >= kc * NR && tile.len() >= MR * NR);
+    pub(super) unsafe fn kernel(
+        kc: usize,
+        a: &[f64],
+        b: &[f64],
+        ldb: usize,
+        tile: &mut [f64],
+        onto: Option<Onto>,
+    ) {
+        assert!(a.len() >= kc * MR && b.len() >= (kc - 1) * ldb + NR && tile.len() >= MR * NR);
         let (a, b) = (a.as_ptr(), b.as_ptr());
-        let mut acc = [[_mm512_setzero_pd(); 2]; NR];
+        let mut acc = [[_mm512_setzero_pd(); 3]; NR];
         for k in 0..kc {
-            let a0 = _mm512_loadu_pd(a.add(k * MR));
-            let a1 = _mm512_loadu_pd(a.add(k * MR + 8));
+            let rows = [
+                _mm512_loadu_pd(a.add(k * MR)),
+                _mm512_loadu_pd(a.add(k * MR + 8)),
+                _mm512_loadu_pd(a.add(k * MR + 16)),
+            ];
             for (j, sums) in acc.iter_mut().enumerate() {
-                let b_kj = _mm512_set1_pd(*b.add(k * NR + j));
-                sums[0] = _mm512_fmadd_pd(a0, b_kj, sums[0]);
-                sums[1] = _mm512_fmadd_pd(a1, b_kj, sums[1]);
+                let b_kj = _mm512_set1_pd(*b.add(k * ldb + j));
+                for (sum, x) in sums.iter_mut().zip(rows) {
+                    *sum = _mm512_fmadd_pd(x, b_kj, *sum);
+                }
             }
+        }
+        if let Some(Onto { c, ldc, subtract }) = onto {
+            for (j, sums) in acc.iter().enumerate() {
+                let column = c.add(j * ldc);
+                for (h, sum) in sums.iter().enumerate() {
+                    let entries = _mm512_loadu_pd(column.add(8 * h));
+                    let updated = if subtract {
+                        _mm512_sub_pd(entries, *sum)
+                    } else {
+                        _mm512_add_pd(entries, *sum)
+                    };
+                    _mm512_storeu_pd(column.add(8 * h), updated);
+                }
+            }
+            return;
         }
         let out = tile.as_mut_ptr();
         for (j, sums) in acc.iter().enumerate() {
-            _mm512_storeu_pd(out.add(j * MR), sums[0]);
-            _mm512_storeu_pd(out.add(j * MR + 8), sums[1]);
+            for (h, sum) in sums.iter().enumerate() {
+                _mm512_storeu_pd(out.add(j * MR + 8 * h), *sum);
+            }
         }
     }
 }
@@ -378,7 +477,10 @@ unsafe fn cholesky_upper_fma(a: &mut [f64], n: usize) -> bool {
 /// less `U₁₂ᵀU₁₂` by [`syrk_upper`].
 #[inline(always)]
 fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
-    let mut panel: Vec<f64> = Vec::new();
+    // The first block's panel is the largest; every entry a block uses is gathered first.
+    let mut panel_buffer = Scratch::unset(NB.min(n) * n.saturating_sub(NB));
+    let mut negated: Vec<[f64; ROWS_AT_ONCE]> = Vec::new();
+    let mut negated_one: Vec<[f64; 1]> = Vec::new();
     for kb in (0..n).step_by(NB) {
         let nb = NB.min(n - kb);
         let block_end = kb + nb;
@@ -406,20 +508,19 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
         // trailing matrix of the same buffer: row_i = (A₁₂ row_i − Σ_{l<i} U[l, i] row_l) / U[i, i].
         // Gathered column by column: each column's nb entries are contiguous in `a`, and
         // the nb rows they go to stay in cache from one column to the next.
-        panel.clear();
-        panel.resize(nb * rest, 0.0);
+        let panel = &mut panel_buffer[..nb * rest];
         for (j, column) in a[block_end * n..].chunks_exact(n).take(rest).enumerate() {
             for (l, x) in column[kb..block_end].iter().enumerate() {
                 panel[l * rest + j] = *x;
             }
         }
-        for i in 0..nb {
-            let (done, this) = panel.split_at_mut(i * rest);
-            let this = &mut this[..rest];
-            let u_i = &a[kb + (kb + i) * n..kb + i + (kb + i) * n]; // U[kb.., kb + i]
-            subtract_rows(this, done, rest, u_i);
-            let pivot = a[kb + i + (kb + i) * n];
-            this.iter_mut().for_each(|x| *x /= pivot);
+        let block = Diagonal { a, n, kb };
+        let groups = nb - nb % ROWS_AT_ONCE;
+        for i0 in (0..groups).step_by(ROWS_AT_ONCE) {
+            solve_panel_rows(panel, rest, i0, block, &mut negated);
+        }
+        for i0 in groups..nb {
+            solve_panel_rows(panel, rest, i0, block, &mut negated_one);
         }
         for (j, column) in a[block_end * n..]
             .chunks_exact_mut(n)
@@ -438,35 +539,115 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
     true
 }
 
-/// `this −= Σ_l u[l] · rows[l]`, for the `u.len()` rows of `rows` (each `width` long), as the
-/// fused chain `x ← x − u[l]·y` over `l` in order for each entry of `this`.
+/// Panel rows solved together by [`solve_panel_rows`]: each row of `U` read serves four.
+const ROWS_AT_ONCE: usize = 4;
+
+/// The factored diagonal block of [`cholesky_blocks`]: `U[kb + l, kb + i]` and the pivots.
+#[derive(Clone, Copy)]
+struct Diagonal<'a> {
+    a: &'a [f64],
+    n: usize,
+    kb: usize,
+}
+
+impl Diagonal<'_> {
+    /// `U[kb + l, kb + i]` for `l < i`: the multipliers of panel row `i`.
+    fn column(&self, i: usize) -> &[f64] {
+        let (n, kb) = (self.n, self.kb);
+        &self.a[kb + (kb + i) * n..kb + i + (kb + i) * n]
+    }
+
+    /// `U[kb + i, kb + i]`.
+    fn pivot(&self, i: usize) -> f64 {
+        self.a[self.kb + i + (self.kb + i) * self.n]
+    }
+}
+
+/// Rows `i0..i0 + R` of the panel (row-major, `width` entries a row, rows before `i0` solved):
+/// each entry `x` of row `i` becomes `(x − Σ_{l<i} U[l, i] · row_l) / U[i, i]`, as the fused
+/// chain `x ← x − U[l, i]·y` over `l` in increasing order and then the division.
 ///
-/// Each entry's chain stays in a register across the rows, so that `this` is read and written
-/// once rather than once a row (one load a multiply-add, against two loads and a store). The
-/// order of the operations on each entry is the same either way, and so are the bits
-/// (`cholesky_keeps_its_bits`). The fits' times before and after are in
-/// benchmarks/results_baseline_fit.txt.
+/// The R rows go through the solved rows together, a chunk of [`CHAIN`] entries at a time,
+/// with their chains in registers, so that each solved row is loaded once for R rows rather
+/// than once a row (the panel is too large for L1, and the solve was bound by those loads).
+/// Within the group, each row takes the rows of the group before it from the registers.
+/// Every entry sees the same operations in the same order as row by row, so the bits are the
+/// same (`cholesky_keeps_its_bits`).
 #[inline(always)]
-fn subtract_rows(this: &mut [f64], rows: &[f64], width: usize, u: &[f64]) {
-    debug_assert!(width > 0 && this.len() == width && rows.len() == u.len() * width);
-    const W: usize = 32; // entries a chain block: 4 AVX-512 registers, 8 AVX2 ones
-    let full = width - width % W;
-    for start in (0..full).step_by(W) {
-        let chunk: &mut [f64; W] = (&mut this[start..start + W]).try_into().expect("W");
-        let mut acc = *chunk;
-        for (row, u_l) in rows.chunks_exact(width).zip(u) {
-            let y: &[f64; W] = row[start..start + W].try_into().expect("W entries");
-            for l in 0..W {
-                acc[l] = (-u_l).mul_add(y[l], acc[l]);
+fn solve_panel_rows<const R: usize>(
+    panel: &mut [f64],
+    width: usize,
+    i0: usize,
+    u: Diagonal<'_>,
+    negated: &mut Vec<[f64; R]>,
+) {
+    let (solved, group) = panel.split_at_mut(i0 * width);
+    let group = &mut group[..R * width];
+    // −U[l, i0 + r] for every l < i0 + R, row l holding the R rows' multipliers (0 where l
+    // is not before the row: those entries are never used).
+    negated.clear();
+    negated.extend((0..i0 + R).map(|l| {
+        std::array::from_fn(|r| {
+            if l < i0 + r {
+                -u.column(i0 + r)[l]
+            } else {
+                0.0
+            }
+        })
+    }));
+    let pivots: [f64; R] = std::array::from_fn(|r| u.pivot(i0 + r));
+    let full = width - width % CHAIN;
+    for start in (0..full).step_by(CHAIN) {
+        solve_chunk::<R, CHAIN>(group, solved, width, start, negated, &pivots);
+    }
+    for start in full..width {
+        solve_chunk::<R, 1>(group, solved, width, start, negated, &pivots);
+    }
+}
+
+/// Entries a chunk of [`solve_panel_rows`]: with four rows, 8 AVX-512 registers of chains.
+const CHAIN: usize = 16;
+
+/// Entries `start..start + W` of [`solve_panel_rows`]' R rows.
+///
+/// The chains are indexed (`acc[r][e]`), not borrowed: the compiler then keeps them in
+/// registers, and a version that split `acc` into borrowed rows made the Cholesky 3× slower.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn solve_chunk<const R: usize, const W: usize>(
+    group: &mut [f64],
+    solved: &[f64],
+    width: usize,
+    start: usize,
+    negated: &[[f64; R]],
+    pivots: &[f64; R],
+) {
+    let i0 = solved.len() / width;
+    let mut acc = [[0.0f64; W]; R];
+    for (r, chains) in acc.iter_mut().enumerate() {
+        chains.copy_from_slice(&group[r * width + start..][..W]);
+    }
+    for (row, m) in solved.chunks_exact(width).zip(negated) {
+        let y: &[f64; W] = row[start..start + W].try_into().expect("W entries");
+        for r in 0..R {
+            for e in 0..W {
+                acc[r][e] = m[r].mul_add(y[e], acc[r][e]);
             }
         }
-        *chunk = acc;
     }
-    let tail = &mut this[full..];
-    for (row, u_l) in rows.chunks_exact(width).zip(u) {
-        for (x, y) in tail.iter_mut().zip(&row[full..]) {
-            *x = (-u_l).mul_add(*y, *x);
+    for r in 0..R {
+        for q in 0..r {
+            let m = negated[i0 + q][r];
+            for e in 0..W {
+                acc[r][e] = m.mul_add(acc[q][e], acc[r][e]);
+            }
         }
+        for e in 0..W {
+            acc[r][e] /= pivots[r];
+        }
+    }
+    for (r, chains) in acc.iter().enumerate() {
+        group[r * width + start..][..W].copy_from_slice(chains);
     }
 }
 
