@@ -35,7 +35,12 @@ from typing import Any
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
 from hapg.config import RunConfig
 from hapg.presets import make_config, settings_for, task_name
-from hapg.sampling import UNGUARDED_EXIT, worker_context, worker_exit_reason
+from hapg.sampling import (
+    UNGUARDED_EXIT,
+    exit_if_a_worker_imports_main,
+    worker_context,
+    worker_exit_reason,
+)
 from hapg.summaries import STOPPED_NAME, summary_path, write_summary
 
 BACKENDS = ("local", "ray")
@@ -286,6 +291,7 @@ def run_study(
     Ctrl-C or SIGTERM stops the running jobs with their checkpoints saved, as with the
     local backend.
     """
+    exit_if_a_worker_imports_main()  # before the study's folder is touched
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if jobs is not None and jobs < 1:

@@ -101,6 +101,11 @@ class _MLPPolicy:
         """Replace θ; it must be a finite float64 array of shape (d,)."""
         self._core.set_params(_as_array(theta))
 
+    def set_params_along(self, theta: ArrayLike, direction: ArrayLike, alpha: float) -> None:
+        """Replace θ by ``theta + alpha * direction``, with the bits numpy gives it, in one
+        pass and without temporaries; both of shape (d,), and the result finite."""
+        self._core.set_params_along(_as_array(theta), _as_array(direction), float(alpha))
+
     def log_prob(self, obs: ArrayLike, actions: ArrayLike) -> FloatArray:
         """log π_θ(a_i | s_i) for every row, shape (N,)."""
         return self._core.log_prob(_as_array(obs), _as_array(actions))

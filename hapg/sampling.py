@@ -247,7 +247,7 @@ def rollout(
         if direction is not None:
             alpha = float(alpha_rng.random())
             alphas.append(alpha)
-            policy.set_params(theta + alpha * direction)
+            policy.set_params_along(theta, direction, alpha)
         t0 = time.perf_counter()
         obs, _ = env.reset(seed=reset_seed)
         env_seconds += time.perf_counter() - t0
@@ -296,19 +296,25 @@ def _worker_main(conn: Connection, env: EnvSource, horizon: int, policy: Policy)
     made.close()
 
 
-def worker_context() -> Any:
-    """The multiprocessing context that hapg's worker processes start in: ``forkserver`` where
-    it exists, else ``spawn``.
+def exit_if_a_worker_imports_main() -> None:
+    """Ends this process at once, with :data:`UNGUARDED_EXIT`, if it is a worker process
+    still importing the main script.
 
-    Both start a worker by importing the main script afresh. A script that trains at the top
-    level, without ``if __name__ == "__main__":``, would then start training again inside each
-    worker, and multiprocessing would stop it there with a long traceback that does not name
-    the cause. Called inside such an import, this ends the worker at once with
-    :data:`UNGUARDED_EXIT`, which the main process's error then explains
-    (:func:`worker_exit_reason`).
+    Worker processes (``forkserver`` or ``spawn``) start by importing the main script afresh.
+    A script that trains at its top level, without ``if __name__ == "__main__":``, would then
+    start training again inside each worker, writing to the run's folder, and multiprocessing
+    would stop it with a long traceback that does not name the cause. hapg calls this where
+    training and studies start, before they write anything; the main process's error then
+    explains the exit code (:func:`worker_exit_reason`).
     """
     if getattr(mp.current_process(), "_inheriting", False):  # multiprocessing's own test
         os._exit(UNGUARDED_EXIT)
+
+
+def worker_context() -> Any:
+    """The multiprocessing context that hapg's worker processes start in: ``forkserver`` where
+    it exists, else ``spawn``."""
+    exit_if_a_worker_imports_main()
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     return mp.get_context(method)
 
@@ -317,6 +323,9 @@ def worker_context() -> Any:
 # of sysexits.h, a code that neither a signal nor an uncaught Python error gives.
 UNGUARDED_EXIT = 78
 
+# What to do about an unguarded main script, for the errors that suspect one.
+GUARD_ADVICE = 'train under `if __name__ == "__main__":` (see the getting-started guide)'
+
 
 def worker_exit_reason(exitcode: int | None, in_process: str = "pass workers=0") -> str:
     """Why a worker process that ended with ``exitcode`` ended, for an error message;
@@ -324,10 +333,12 @@ def worker_exit_reason(exitcode: int | None, in_process: str = "pass workers=0")
     if exitcode == UNGUARDED_EXIT:
         script = getattr(sys.modules.get("__main__"), "__file__", None) or "the main script"
         return (
-            f"it imported {script}, which starts training when it is imported: train under "
-            f'`if __name__ == "__main__":` (see the getting-started guide), or {in_process}'
+            f"it imported {script}, which starts training when it is imported: "
+            f"{GUARD_ADVICE}, or {in_process}"
         )
-    if exitcode is not None and exitcode < 0:
+    if exitcode is None:
+        return "it closed its pipe and was still running 5 s later"
+    if exitcode < 0:
         return f"it was killed by signal {-exitcode}"
     return f"its exit code was {exitcode}"
 
@@ -399,13 +410,25 @@ class Sampler:
             self._local_env = make_env(env, horizon)
             return
         ctx = worker_context()
-        for _ in range(workers):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, env, horizon, policy), daemon=True)
-            proc.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
+        try:
+            for _ in range(workers):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker_main, args=(child, env, horizon, policy), daemon=True
+                )
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+        except (EOFError, OSError) as e:
+            # The start method's own server process failed. Newer CPythons have the
+            # forkserver import the main script too, and an unguarded one ends it.
+            self.close()
+            self._closed_by = (
+                f"the sampler's worker processes could not start ({type(e).__name__}: {e}); "
+                f"if the main script trains when it is imported, {GUARD_ADVICE}"
+            )
+            raise WorkerError(self._closed_by) from None
         for conn in self._conns:
             self._receive(conn)
 

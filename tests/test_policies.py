@@ -401,6 +401,42 @@ def test_initialization_follows_the_documented_layout() -> None:
     assert np.array_equal(policy.get_params(), same)
 
 
+@given(
+    cases(),
+    st.floats(0.0, 1.0),
+    st.integers(0, 2**32 - 1),
+    st.floats(-300, 300),
+)
+def test_set_params_along_has_the_bits_of_numpy(case: Case, alpha: float, seed: int, scale: float):
+    # The sampler's per-episode θ + a·v, one pass in the core, against numpy's two operations
+    # (rounded product, rounded sum): equal bits, at every magnitude the entries may have.
+    rng = np.random.default_rng(seed)
+    d = case.policy.num_params
+    theta = rng.normal(size=d) * 2.0 ** rng.integers(-60, 60, size=d)
+    direction = rng.normal(size=d) * 2.0 ** (scale / 10)
+    case.policy.set_params_along(theta, direction, alpha)
+    along = case.policy.get_params()
+    case.policy.set_params(theta + alpha * direction)
+    assert along.tobytes() == case.policy.get_params().tobytes()
+
+
+def test_a_refused_set_params_along_leaves_theta_as_it_was() -> None:
+    policy = GaussianMLPPolicy(3, 2, (4,), seed=1)
+    before = policy.get_params()
+    d = policy.num_params
+    for call, message in [
+        (lambda: policy.set_params_along(np.zeros(d), np.zeros(d - 1), 0.5), "direction: expected shape"),
+        (lambda: policy.set_params_along(np.zeros((d, 1)), np.zeros(d), 0.5), "theta: expected shape"),
+        (lambda: policy.set_params_along(np.zeros(d), np.full(d, 1e308), 1e10), r"theta \+ alpha \* direction: entries must be finite"),
+        (lambda: policy.set_params_along(np.zeros(d), np.ones(d), np.nan), r"theta \+ alpha \* direction: entries must be finite"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            call()
+        assert policy.get_params().tobytes() == before.tobytes()
+    policy.set_params_along(before, np.ones(d), 0.25)  # and a good call after them works
+    assert np.array_equal(policy.get_params(), before + 0.25)
+
+
 def test_pickle_round_trip() -> None:
     policy = CategoricalMLPPolicy(3, 4, (5,), seed=2)
     clone = pickle.loads(pickle.dumps(policy))

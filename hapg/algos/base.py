@@ -45,6 +45,7 @@ from hapg.sampling import (
     WorkerError,
     describe_env,
     env_source,
+    exit_if_a_worker_imports_main,
     made_by,
     make_env,
 )
@@ -358,6 +359,7 @@ class Algorithm:
             return self._learn(total, callback)
 
     def _learn(self, total: int, callback: Callback | None) -> Algorithm:
+        exit_if_a_worker_imports_main()  # before the run folder is touched
         if self.run_dir is not None:
             self._prepare_run_dir()
         logger = Logger(self.run_dir, self.verbose, keep_rows=self._csv_rows, write=self._print)

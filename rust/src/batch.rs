@@ -20,8 +20,9 @@ use crate::scratch::Scratch;
 use std::ops::Range;
 
 /// A parameter vector in θ's layout, checked once to be finite, so that calls with a stored θ
-/// (such as sampling one action) do not scan it again. Build it with [`Policy::params`].
-#[derive(Debug, Clone, PartialEq)]
+/// (such as sampling one action) do not scan it again. Build it with [`Policy::params`]; the
+/// default is an empty buffer for [`Policy::params_along`] to fill.
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Params(Vec<f64>);
 
 impl Params {
@@ -154,6 +155,25 @@ impl<H: Head> Policy<H> {
     pub fn params(&self, arg: &'static str, values: Vec<f64>) -> Result<Params> {
         self.check_theta(arg, &values)?;
         Ok(Params(values))
+    }
+
+    /// `θ + α·v` as a parameter vector, in `buffer`'s allocation: each entry `θ_i + α·v_i`,
+    /// the product rounded and then the sum, the operations numpy makes for `theta + alpha *
+    /// direction`, so the bits are the same. `theta` and `direction` must have length d, and
+    /// the result must be finite.
+    pub fn params_along(
+        &self,
+        theta: &[f64],
+        direction: &[f64],
+        alpha: f64,
+        buffer: Params,
+    ) -> Result<Params> {
+        self.check_len("theta", theta)?;
+        self.check_len("direction", direction)?;
+        let mut values = buffer.0;
+        values.clear();
+        values.extend(theta.iter().zip(direction).map(|(t, v)| t + alpha * v));
+        self.params("theta + alpha * direction", values)
     }
 
     /// Checks that a vector in θ's layout (named `arg`) has length d and is finite.

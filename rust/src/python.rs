@@ -244,6 +244,8 @@ fn obs_shape(shape: &[usize]) -> (Vec<usize>, bool) {
 pub struct GaussianMLP {
     policy: GaussianPolicy,
     theta: Params,
+    // The buffer of the θ before the last `set_params_along`, for the next one to fill.
+    spare: Params,
     act_dim: usize,
 }
 
@@ -252,6 +254,8 @@ pub struct GaussianMLP {
 pub struct CategoricalMLP {
     policy: CategoricalPolicy,
     theta: Params,
+    // The buffer of the θ before the last `set_params_along`, for the next one to fill.
+    spare: Params,
     n_actions: usize,
 }
 
@@ -293,6 +297,36 @@ macro_rules! policy_methods {
                     }
                     self.theta = self.policy.params("theta", t.data.into_owned())?;
                     Ok(())
+                })
+            }
+
+            /// Replaces θ by `theta + alpha * direction`, computed as numpy computes it (the
+            /// same bits) without numpy's two temporary arrays and the copy of `set_params`:
+            /// the sampler sets a trajectory's point on the path this way, once an episode.
+            /// Both arrays must be float64 `(d,)`, and the result finite.
+            fn set_params_along(
+                &mut self,
+                theta: &Bound<'_, PyAny>,
+                direction: &Bound<'_, PyAny>,
+                alpha: f64,
+            ) -> PyResult<()> {
+                with_f64!("theta", theta, |t| {
+                    with_f64!("direction", direction, |v| {
+                        for (arg, shape) in [("theta", &t.shape), ("direction", &v.shape)] {
+                            if shape.len() != 1 {
+                                return Err(Error::Shape {
+                                    arg,
+                                    expected: format!("({},)", self.policy.num_params()),
+                                    got: crate::error::shape_str(shape),
+                                }
+                                .into());
+                            }
+                        }
+                        let buffer = std::mem::take(&mut self.spare);
+                        let along = self.policy.params_along(&t.data, &v.data, alpha, buffer)?;
+                        self.spare = std::mem::replace(&mut self.theta, along);
+                        Ok(())
+                    })
                 })
             }
 
@@ -527,6 +561,7 @@ policy_methods!(GaussianMLP, {
         Ok(GaussianMLP {
             policy,
             theta,
+            spare: Params::default(),
             act_dim,
         })
     }
@@ -1027,6 +1062,7 @@ policy_methods!(CategoricalMLP, {
         Ok(CategoricalMLP {
             policy,
             theta,
+            spare: Params::default(),
             n_actions,
         })
     }

@@ -26,6 +26,10 @@ pub(crate) const KC: usize = 256;
 /// while every column of `C` goes past them. A multiple of every kernel's tile rows and
 /// columns, so that the blocks start on a panel.
 const MC: usize = 96;
+const _: () = assert!(
+    MC.is_multiple_of(24) && MC.is_multiple_of(8) && MC.is_multiple_of(6),
+    "MC: a multiple of every tile's rows and columns"
+);
 
 /// The register-tile kernels, and the tile shape each keeps in registers.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -448,39 +452,41 @@ pub(crate) fn cholesky_upper(a: &mut [f64], n: usize) -> bool {
         // SAFETY: AVX2 and FMA were detected just above.
         return unsafe { cholesky_upper_fma(a, n) };
     }
-    cholesky_blocks(a, n)
+    cholesky_blocks::<4>(a, n)
 }
 
-/// [`cholesky_blocks`] compiled for AVX-512F.
+/// [`cholesky_blocks`] compiled for AVX-512F, its panel's chains 16 entries wide (the four
+/// rows' chains take 8 of the 32 registers).
 ///
 /// # Safety
 /// The CPU must support AVX-512F, AVX2, FMA and F16C (which rustc takes avx512f to imply).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn cholesky_upper_avx512(a: &mut [f64], n: usize) -> bool {
-    cholesky_blocks(a, n)
+    cholesky_blocks::<16>(a, n)
 }
 
 /// [`cholesky_blocks`] compiled for AVX2 and FMA: the same operations, `mul_add` as one
-/// instruction and the dot products on vector lanes.
+/// instruction and the dot products on vector lanes; the panel's chains 8 entries wide (8 of
+/// the 16 registers).
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn cholesky_upper_fma(a: &mut [f64], n: usize) -> bool {
-    cholesky_blocks(a, n)
+    cholesky_blocks::<8>(a, n)
 }
 
 /// Right-looking blocked Cholesky: for each block of [`NB`] columns, the diagonal block of `U`
 /// (by dot products), the panel `U₁₂ = U₁₁⁻ᵀ A₁₂` to its right, and then the trailing matrix
-/// less `U₁₂ᵀU₁₂` by [`syrk_upper`].
+/// less `U₁₂ᵀU₁₂` by [`syrk_upper`]. `W` is the width of the panel solve's chains
+/// ([`solve_panel_rows`]), chosen for the build's registers; it does not change the bits.
 #[inline(always)]
-fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
+fn cholesky_blocks<const W: usize>(a: &mut [f64], n: usize) -> bool {
     // The first block's panel is the largest; every entry a block uses is gathered first.
     let mut panel_buffer = Scratch::unset(NB.min(n) * n.saturating_sub(NB));
     let mut negated: Vec<[f64; ROWS_AT_ONCE]> = Vec::new();
-    let mut negated_one: Vec<[f64; 1]> = Vec::new();
     for kb in (0..n).step_by(NB) {
         let nb = NB.min(n - kb);
         let block_end = kb + nb;
@@ -514,13 +520,12 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
                 panel[l * rest + j] = *x;
             }
         }
+        // A block with a panel is a full one (only the last can be shorter, and it has no
+        // columns to its right), so its rows come in whole groups.
+        debug_assert_eq!(nb, NB);
         let block = Diagonal { a, n, kb };
-        let groups = nb - nb % ROWS_AT_ONCE;
-        for i0 in (0..groups).step_by(ROWS_AT_ONCE) {
-            solve_panel_rows(panel, rest, i0, block, &mut negated);
-        }
-        for i0 in groups..nb {
-            solve_panel_rows(panel, rest, i0, block, &mut negated_one);
+        for i0 in (0..nb).step_by(ROWS_AT_ONCE) {
+            solve_panel_rows::<ROWS_AT_ONCE, W>(panel, rest, i0, block, &mut negated);
         }
         for (j, column) in a[block_end * n..]
             .chunks_exact_mut(n)
@@ -541,6 +546,10 @@ fn cholesky_blocks(a: &mut [f64], n: usize) -> bool {
 
 /// Panel rows solved together by [`solve_panel_rows`]: each row of `U` read serves four.
 const ROWS_AT_ONCE: usize = 4;
+const _: () = assert!(
+    NB.is_multiple_of(ROWS_AT_ONCE),
+    "a block's rows come in whole groups"
+);
 
 /// The factored diagonal block of [`cholesky_blocks`]: `U[kb + l, kb + i]` and the pivots.
 #[derive(Clone, Copy)]
@@ -567,14 +576,14 @@ impl Diagonal<'_> {
 /// each entry `x` of row `i` becomes `(x − Σ_{l<i} U[l, i] · row_l) / U[i, i]`, as the fused
 /// chain `x ← x − U[l, i]·y` over `l` in increasing order and then the division.
 ///
-/// The R rows go through the solved rows together, a chunk of [`CHAIN`] entries at a time,
+/// The R rows go through the solved rows together, a chunk of `W` entries at a time,
 /// with their chains in registers, so that each solved row is loaded once for R rows rather
 /// than once a row (the panel is too large for L1, and the solve was bound by those loads).
 /// Within the group, each row takes the rows of the group before it from the registers.
 /// Every entry sees the same operations in the same order as row by row, so the bits are the
 /// same (`cholesky_keeps_its_bits`).
 #[inline(always)]
-fn solve_panel_rows<const R: usize>(
+fn solve_panel_rows<const R: usize, const W: usize>(
     panel: &mut [f64],
     width: usize,
     i0: usize,
@@ -596,17 +605,14 @@ fn solve_panel_rows<const R: usize>(
         })
     }));
     let pivots: [f64; R] = std::array::from_fn(|r| u.pivot(i0 + r));
-    let full = width - width % CHAIN;
-    for start in (0..full).step_by(CHAIN) {
-        solve_chunk::<R, CHAIN>(group, solved, width, start, negated, &pivots);
+    let full = width - width % W;
+    for start in (0..full).step_by(W) {
+        solve_chunk::<R, W>(group, solved, width, start, negated, &pivots);
     }
     for start in full..width {
         solve_chunk::<R, 1>(group, solved, width, start, negated, &pivots);
     }
 }
-
-/// Entries a chunk of [`solve_panel_rows`]: with four rows, 8 AVX-512 registers of chains.
-const CHAIN: usize = 16;
 
 /// Entries `start..start + W` of [`solve_panel_rows`]' R rows.
 ///
@@ -774,7 +780,7 @@ mod tests {
         let n = 2 * NB + 37; // two full blocks and a part; panels with and without a tail
         let a = spd(n, 5);
         type Factor = fn(&mut [f64], usize) -> bool;
-        let mut builds: Vec<(&str, Factor)> = vec![("portable", cholesky_blocks)];
+        let mut builds: Vec<(&str, Factor)> = vec![("portable", cholesky_blocks::<4>)];
         #[cfg(target_arch = "x86_64")]
         {
             if crate::cpu::has_avx2_fma() {
