@@ -7,6 +7,8 @@ no global state: each run owns its logger.
 from __future__ import annotations
 
 import csv
+import functools
+import math
 import os
 import socket
 import struct
@@ -161,47 +163,35 @@ class _TensorBoard:
     go into one event, a Summary with a value per key, as TensorFlow's merged summaries are
     written; TensorBoard reads each value by its tag, as from an event of its own.
 
-    Why not tensorboardX's SummaryWriter: it hands each event through a queue to a writer
-    thread, which computes the CRCs in Python while it holds the GIL (65 µs for an event of 424
-    bytes: ``python -c "import timeit; from tensorboardX.crc32c import crc32c; d = bytes(424);
-    print(timeit.timeit(lambda: crc32c(d), number=1000))"``, in ms), so the run's own thread
-    waits for it at its next core call. Reacher STORM-PG with ``workers=0`` spent 14.0 % of its
-    time outside env stepping with that writer (at 22be61b) and 12.6 % with this one, and
-    12.8 % with no TensorBoard at all: medians of three alternated runs of ``python
-    benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01 --probes 100000``
-    (``--no-tensorboard`` for the last). Here the CRCs are the core's, and one event
-    of 14 scalars takes 27 µs: ``python -c "import pathlib, tempfile, time; from hapg.logger
-    import _tensorboard_writer; w = _tensorboard_writer(pathlib.Path(tempfile.mkdtemp())); s =
-    {f'k{i}': 1.0 for i in range(14)}; t = time.perf_counter(); [w.add_scalars(i, s) for i in
-    range(300)]; w.close(); print((time.perf_counter() - t) / 300)"``.
+    hapg encodes the few messages it writes itself (:func:`_event`), so it needs no protocol
+    buffer library: a test compares the bytes with tensorboardX's classes'. The CRCs are the
+    core's. An event of 25 scalars took 39–45 µs to write with tensorboardX's classes, most
+    of it making a Value object per scalar, and takes 14–17 µs so, in two runs of ``python
+    benchmarks/bench_logger.py`` (medians).
+    tensorboardX's own SummaryWriter was slower still: it hands each event to a writer thread
+    that computes the CRCs in Python while it holds the GIL, and the run's thread waited for it.
     """
 
-    def __init__(self, folder: Path, event: Any, summary: Any) -> None:
-        self.event, self.summary = event, summary
+    def __init__(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         # TensorBoard reads every file with "tfevents" in its name, in name order.
         name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}"
         self.file: BinaryIO = (folder / name).open("ab")
         if self.file.tell() == 0:
-            self._write(event(wall_time=time.time(), file_version="brain.Event:2"))
+            self._write(_event(time.time(), 0, file_version="brain.Event:2"))
 
     def add_scalars(self, step: int, scalars: dict[str, float]) -> None:
         """One event at ``step`` with every scalar of ``scalars``."""
-        if not scalars:
-            return
-        values = [self.summary.Value(tag=k, simple_value=float(v)) for k, v in scalars.items()]
-        self._write(
-            self.event(wall_time=time.time(), step=step, summary=self.summary(value=values))
-        )
+        if scalars:
+            self._write(_event(time.time(), step, scalars=scalars))
 
-    def _write(self, event: Any) -> None:
-        data = event.SerializeToString()
-        length = struct.pack("<Q", len(data))
+    def _write(self, event: bytes) -> None:
+        length = struct.pack("<Q", len(event))
         self.file.write(
             length
             + struct.pack("<I", _core.masked_crc32c(length))
-            + data
-            + struct.pack("<I", _core.masked_crc32c(data))
+            + event
+            + struct.pack("<I", _core.masked_crc32c(event))
         )
 
     def flush(self) -> None:
@@ -213,44 +203,83 @@ class _TensorBoard:
         self.file.close()
 
 
-def _import_tensorboardx_protos() -> tuple[Any, Any]:
-    """tensorboardX's Event and Summary messages, imported without importing PyTorch.
+# Protocol buffer wire types: a varint, 8 fixed bytes, a length-prefixed run, 4 fixed bytes.
+_VARINT, _FIXED64, _BYTES, _FIXED32 = 0, 1, 2, 5
 
-    Where PyTorch is installed, tensorboardX imports it with itself only to name torch.Tensor
-    in type hints (tensorboardX/writer.py); hapg logs floats. That import took 2.2 of the 2.2 s
-    that ``python -X importtime -c "import tensorboardX"`` reported here, a start-up cost of
-    every run. Unless PyTorch is loaded already, ``import torch`` fails for the length of this
-    import (a None in sys.modules is how Python marks a module as unimportable); tensorboardX
-    then falls back to numpy, and a later ``import torch`` works as usual.
+
+def _key(field: int, wire_type: int) -> bytes:
+    return _varint(field << 3 | wire_type)
+
+
+def _varint(n: int) -> bytes:
+    """``n`` (≥ 0) as a protocol buffer varint: 7 bits a byte, low bits first."""
+    out = bytearray()
+    while n > 0x7F:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _length_prefixed(field: int, payload: bytes) -> bytes:
+    return _key(field, _BYTES) + _varint(len(payload)) + payload
+
+
+def _event(
+    wall_time: float,
+    step: int,
+    *,
+    file_version: str | None = None,
+    scalars: dict[str, float] | None = None,
+) -> bytes:
+    """A serialized ``tensorboard.Event`` (event.proto: wall_time = 1, step = 2, file_version
+    = 3, summary = 5) holding ``file_version`` or a Summary (summary.proto: value = 1) with one
+    Value (tag = 1, simple_value = 2, a float32) per scalar.
+
+    Fields are written in field order, and a proto3 field at its default (a step of 0, a time
+    whose bits are all zero) is left out, as protocol buffer libraries do; ``simple_value``
+    belongs to a oneof, so it is written even when it is 0. A scalar outside float32's range
+    becomes ±inf, as it does when a library stores it in a float field.
     """
-    hide = "torch" not in sys.modules
-    if hide:
-        sys.modules["torch"] = None  # type: ignore[assignment]
+    wall_time_bytes = struct.pack("<d", wall_time)
+    out = b"" if wall_time_bytes == bytes(8) else _key(1, _FIXED64) + wall_time_bytes
+    if step:
+        out += _key(2, _VARINT) + _varint(step)
+    if file_version is not None:
+        out += _length_prefixed(3, file_version.encode())
+    if scalars is not None:
+        floats = _float32_bytes(list(scalars.values()))
+        summary = b"".join(
+            _value_prefix(tag) + floats[4 * i : 4 * i + 4] for i, tag in enumerate(scalars)
+        )
+        out += _length_prefixed(5, summary)
+    return out
+
+
+@functools.lru_cache(maxsize=4096)
+def _value_prefix(tag: str) -> bytes:
+    """A Summary's Value field up to its float32: the same for every event with this tag."""
+    head = _length_prefixed(1, tag.encode()) + _key(2, _FIXED32)
+    return _key(1, _BYTES) + _varint(len(head) + 4) + head
+
+
+def _float32_bytes(values: list[float]) -> bytes:
+    """``values`` as little-endian float32s, each rounded as C's ``(float)x`` rounds it (which
+    is what struct does, and a protocol buffer library); one too large for a float32 becomes
+    ±inf, where struct would refuse it."""
     try:
-        from tensorboardX.proto.event_pb2 import Event
-        from tensorboardX.proto.summary_pb2 import Summary
-    finally:
-        if hide and "torch" in sys.modules and sys.modules["torch"] is None:
-            del sys.modules["torch"]
-    return Event, Summary
+        return struct.pack(f"<{len(values)}f", *values)
+    except OverflowError:
+        return b"".join(_one_float32(v) for v in values)
+
+
+def _one_float32(value: float) -> bytes:
+    try:
+        return struct.pack("<f", value)
+    except OverflowError:
+        return struct.pack("<f", math.copysign(math.inf, value))
 
 
 def _tensorboard_writer(folder: Path) -> _TensorBoard | None:
-    """An event file in ``folder``/tensorboard if tensorboardX or TensorBoard is installed (for
-    the protocol buffers' classes); else None."""
-    import importlib
-    import importlib.util
-
-    if importlib.util.find_spec("tensorboardX") is None and (
-        importlib.util.find_spec("tensorboard") is None
-    ):
-        return None
-    try:
-        event, summary = _import_tensorboardx_protos()
-    except ImportError:
-        try:
-            event = importlib.import_module("tensorboard.compat.proto.event_pb2").Event
-            summary = importlib.import_module("tensorboard.compat.proto.summary_pb2").Summary
-        except ImportError:
-            return None
-    return _TensorBoard(folder / "tensorboard", event, summary)
+    """The run's TensorBoard event file, in ``folder``/tensorboard."""
+    return _TensorBoard(folder / "tensorboard")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import signal
 import struct
@@ -269,49 +270,52 @@ def test_tensorboard_gets_every_iteration(tmp_path):
         assert [(step, np.float32(value)) for step, value in scalars[key]] == expected
 
 
-def test_the_tensorboard_writer_does_not_import_torch(tmp_path):
-    """tensorboardX imports PyTorch, where it is installed, for type hints alone: 2 s of every
-    run's start. hapg's writer hides it for that import; a later ``import torch`` works.
+@pytest.mark.parametrize(
+    ("wall_time", "step", "scalars"),
+    [
+        (1766645000.25, 0, {"a": 1.0}),  # step 0: left out, as proto3 does
+        (1.0, 1, {"rollout/ep_rew_mean": 0.0, "train/grad_norm": -2.5}),  # 0.0: kept (a oneof)
+        (0.0, 2**40 + 3, {"big": 1e40, "small": -1e40, "tiny": 1e-50, "int": 7}),
+        (3.5, 300, {f"k{i}/" + "é" * (i % 3): i * 0.37 for i in range(200)}),  # long lengths
+        (2.0, 200, {"t" * 130: 1.0}),  # varints of 128-255: two bytes
+    ],
+)
+def test_tensorboard_events_have_the_bytes_of_the_protocol_buffers(wall_time, step, scalars):
+    # hapg encodes its events itself; tensorboardX's classes are the reference.
+    pytest.importorskip("tensorboardX")
+    from tensorboardX.proto.event_pb2 import Event
+    from tensorboardX.proto.summary_pb2 import Summary
 
-    A stand-in ``torch`` package, first on the child's path, records each import of it in a
-    file: the test needs no PyTorch, and runs wherever tensorboardX is installed."""
-    import os
+    from hapg.logger import _event
+
+    values = [Summary.Value(tag=k, simple_value=float(v)) for k, v in scalars.items()]
+    expected = Event(wall_time=wall_time, step=step, summary=Summary(value=values))
+    assert _event(wall_time, step, scalars=scalars) == expected.SerializeToString()
+    version = Event(wall_time=wall_time, file_version="brain.Event:2").SerializeToString()
+    assert _event(wall_time, 0, file_version="brain.Event:2") == version
+
+
+def test_the_tensorboard_writer_needs_no_protocol_buffer_library(tmp_path):
+    """hapg writes its event files without tensorboardX, TensorBoard or protobuf (and so
+    without the PyTorch that tensorboardX imports where it is installed)."""
     import subprocess
     import sys
 
-    pytest.importorskip("tensorboardX")
-    fake = tmp_path / "fake" / "torch"
-    fake.mkdir(parents=True)
-    imported = tmp_path / "torch-imported"
-    (fake / "__init__.py").write_text(
-        f"import pathlib\npathlib.Path({str(imported)!r}).touch()\nclass Tensor: ...\n"
-    )
     script = (
         "import sys, pathlib\n"
         "from hapg.logger import _tensorboard_writer\n"
         f"w = _tensorboard_writer(pathlib.Path({str(tmp_path)!r}))\n"
-        "w.add_scalars(0, {'a': 1.0}); w.close()\n"
-        "assert 'torch' not in sys.modules, 'torch is in sys.modules'\n"
-        f"assert not pathlib.Path({str(imported)!r}).exists(), 'torch was imported'\n"
-        "import torch\n"
-        "print(torch.Tensor.__name__)\n"
+        "w.add_scalars(3, {'a': 1.0}); w.close()\n"
+        "loaded = [m for m in ('tensorboardX', 'tensorboard', 'google.protobuf', 'torch')\n"
+        "          if m in sys.modules]\n"
+        "assert not loaded, loaded\n"
     )
-    path = os.pathsep.join([str(tmp_path / "fake"), os.environ.get("PYTHONPATH", "")])
-    # The control: without hapg's hiding, tensorboardX does import the stand-in (else the
-    # check below would pass whatever hapg did).
-    control = subprocess.run(
-        [sys.executable, "-c", "import tensorboardX"], capture_output=True, text=True,
-        env={**os.environ, "PYTHONPATH": path}, cwd=tmp_path,
-    )  # fmt: skip
-    assert control.returncode == 0 and imported.exists(), control.stderr
-    imported.unlink()
-    done = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True,
-        env={**os.environ, "PYTHONPATH": path}, cwd=tmp_path,  # not the checkout's hapg/
-    )  # fmt: skip
-    assert done.returncode == 0 and done.stdout.strip() == "Tensor", done.stderr
-    assert imported.exists()  # the later import did reach the stand-in
-    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    ran = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path
+    )
+    assert ran.returncode == 0, ran.stderr
+    if importlib.util.find_spec("tensorboardX") is not None:
+        assert _tensorboard_scalars(tmp_path / "tensorboard") == {"a": [(3, 1.0)]}
 
 
 @pytest.mark.parametrize("workers", [0, 2])
