@@ -287,14 +287,7 @@ macro_rules! policy_methods {
             /// Replaces θ; it must be finite and of length d.
             fn set_params(&mut self, theta: &Bound<'_, PyAny>) -> PyResult<()> {
                 with_f64!("theta", theta, |t| {
-                    if t.shape.len() != 1 {
-                        return Err(Error::Shape {
-                            arg: "theta",
-                            expected: format!("({},)", self.policy.num_params()),
-                            got: crate::error::shape_str(&t.shape),
-                        }
-                        .into());
-                    }
+                    self.check_vector_shape("theta", &t.shape)?;
                     self.theta = self.policy.params("theta", t.data.into_owned())?;
                     Ok(())
                 })
@@ -312,16 +305,8 @@ macro_rules! policy_methods {
             ) -> PyResult<()> {
                 with_f64!("theta", theta, |t| {
                     with_f64!("direction", direction, |v| {
-                        for (arg, shape) in [("theta", &t.shape), ("direction", &v.shape)] {
-                            if shape.len() != 1 {
-                                return Err(Error::Shape {
-                                    arg,
-                                    expected: format!("({},)", self.policy.num_params()),
-                                    got: crate::error::shape_str(shape),
-                                }
-                                .into());
-                            }
-                        }
+                        self.check_vector_shape("theta", &t.shape)?;
+                        self.check_vector_shape("direction", &v.shape)?;
                         let buffer = std::mem::take(&mut self.spare);
                         let along = self.policy.params_along(&t.data, &v.data, alpha, buffer)?;
                         self.spare = std::mem::replace(&mut self.theta, along);
