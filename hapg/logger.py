@@ -165,9 +165,8 @@ class _TensorBoard:
 
     hapg encodes the few messages it writes itself (:func:`_event`), so it needs no protocol
     buffer library: a test compares the bytes with tensorboardX's classes'. The CRCs are the
-    core's. An event of 25 scalars took 39–45 µs to write with tensorboardX's classes, most
-    of it making a Value object per scalar, and takes 14–17 µs so, in two runs of ``python
-    benchmarks/bench_logger.py`` (medians).
+    core's. An event of 25 scalars took 39–45 µs to write with tensorboardX's classes and
+    takes 14–17 µs so, in two runs of ``python benchmarks/bench_logger.py`` (medians).
     tensorboardX's own SummaryWriter was slower still: it hands each event to a writer thread
     that computes the CRCs in Python while it holds the GIL, and the run's thread waited for it.
     """
@@ -281,5 +280,6 @@ def _one_float32(value: float) -> bytes:
 
 
 def _tensorboard_writer(folder: Path) -> _TensorBoard | None:
-    """The run's TensorBoard event file, in ``folder``/tensorboard."""
+    """The run's TensorBoard event file, in ``folder``/tensorboard (a Logger also takes None:
+    ``benchmarks/profile_iteration.py --no-tensorboard`` puts in a writer that gives it)."""
     return _TensorBoard(folder / "tensorboard")

@@ -699,6 +699,35 @@ impl Observations {
         Ok(())
     }
 
+    /// Keeps `obs` as a new row and returns `sample(policy, row, uniform)`, the action drawn
+    /// for it with the generator's uniforms, `policy` borrowed for the draw. The observation
+    /// comes first: converting one that is not an array runs Python code, which must not find
+    /// the policy borrowed. If the borrow or the draw fails, nothing is kept (see `refuse`).
+    fn keep_and_sample<P, R>(
+        &mut self,
+        py: Python<'_>,
+        obs: &Bound<'_, PyAny>,
+        episode_step: Option<usize>,
+        policy: &Py<P>,
+        sample: impl FnOnce(&P, &[f64], &mut dyn FnMut() -> f64) -> crate::error::Result<R>,
+    ) -> PyResult<R>
+    where
+        P: pyo3::PyClass<Frozen = pyo3::pyclass::boolean_struct::False>,
+    {
+        let start = self.keep(py, obs)?;
+        let Ok(policy) = policy.try_borrow(py) else {
+            self.rows.truncate(start);
+            return Err(PyRuntimeError::new_err(
+                "the policy is being changed elsewhere",
+            ));
+        };
+        let row = &self.rows[start..];
+        let drawn = self.rng.draw(py, |uniform| sample(&policy, row, uniform));
+        drawn
+            .and_then(|sampled| sampled.map_err(PyErr::from))
+            .map_err(|e| self.refuse(start, episode_step, e))
+    }
+
     /// Drops the row kept at `start`, whose draw failed with `error` (nothing is kept for a
     /// refused observation), and returns the error to raise. The core refuses an observation
     /// that is not finite; in an episode (`episode_step` is the step's index) it is named
@@ -835,25 +864,11 @@ impl GaussianStepper {
         obs: &Bound<'py, PyAny>,
         episode_step: Option<usize>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        // The observation first: converting one that is not an array runs Python code, which
-        // must not find the policy borrowed.
-        let start = self.kept.keep(py, obs)?;
-        let Ok(policy) = self.policy.try_borrow(py) else {
-            self.kept.rows.truncate(start);
-            return Err(PyRuntimeError::new_err(
-                "the policy is being changed elsewhere",
-            ));
-        };
-        let row = &self.kept.rows[start..];
-        let drawn = self.kept.rng.draw(py, |uniform| {
-            policy
-                .policy
-                .sample(&policy.theta, row, &[1, row.len()], uniform)
-        });
-        let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
-            Ok(action) => action,
-            Err(e) => return Err(self.kept.refuse(start, episode_step, e)),
-        };
+        let action =
+            self.kept
+                .keep_and_sample(py, obs, episode_step, &self.policy, |p, row, uniform| {
+                    p.policy.sample(&p.theta, row, &[1, row.len()], uniform)
+                })?;
         // Written straight into a numpy-owned array: a Vec handed to numpy would bring a
         // second Python object, its owner, every step.
         let clipped = PyArray1::from_iter(
@@ -929,25 +944,12 @@ impl CategoricalStepper {
         obs: &Bound<'_, PyAny>,
         episode_step: Option<usize>,
     ) -> PyResult<i64> {
-        // The observation first: converting one that is not an array runs Python code, which
-        // must not find the policy borrowed.
-        let start = self.kept.keep(py, obs)?;
-        let Ok(policy) = self.policy.try_borrow(py) else {
-            self.kept.rows.truncate(start);
-            return Err(PyRuntimeError::new_err(
-                "the policy is being changed elsewhere",
-            ));
-        };
-        let row = &self.kept.rows[start..];
-        let drawn = self.kept.rng.draw(py, |uniform| {
-            policy
-                .policy
-                .sample(&policy.theta, row, &[1, row.len()], uniform)
-        });
-        let action = match drawn.and_then(|sampled| sampled.map_err(PyErr::from)) {
-            Ok(picks) => picks[0] as i64,
-            Err(e) => return Err(self.kept.refuse(start, episode_step, e)),
-        };
+        let picks =
+            self.kept
+                .keep_and_sample(py, obs, episode_step, &self.policy, |p, row, uniform| {
+                    p.policy.sample(&p.theta, row, &[1, row.len()], uniform)
+                })?;
+        let action = picks[0] as i64;
         self.actions.push(action);
         Ok(action)
     }
