@@ -336,7 +336,8 @@ impl<H: Head> Policy<H> {
         self.head.check_actions(actions, n)?;
         Self::check_vector("weights", weights, weights_shape, n)?;
         let d = self.num_params();
-        let batch = Batch::new(self, theta, v, obs, actions, n);
+        let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
+        let batch = Batch::new(self, theta, v, &v_rev, obs, actions, n);
         let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
             let trace = self.dual_forward(theta, v, obs, actions, &r);
             let (g, hv) = acc.split_at_mut(d);
@@ -382,7 +383,9 @@ impl<H: Head> Policy<H> {
         Self::check_vector("weights", weights, weights_shape, n)?;
         check_lengths(lengths, n)?;
         let starts = trajectory_starts(lengths);
-        Ok(self.terms(theta, v, obs, n, actions, weights, &starts))
+        let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
+        let (g, delta) = self.terms(theta, v, &v_rev, obs, n, actions, weights, &starts);
+        Ok((g.into_vec(), delta.into_vec()))
     }
 
     /// `Σ_τ Δ(θ_prev + a_τ v; τ, v)` of eq. (15): each trajectory τ is evaluated at its own
@@ -421,16 +424,20 @@ impl<H: Head> Policy<H> {
         check_finite("alphas", alphas)?;
         let starts = trajectory_starts(lengths);
         let d = self.num_params();
+        // v's reverse-pass copy is the same for every trajectory: made once, for the longest.
+        // (It is read only by chunks of more than FEW rows, so the bits do not depend on it.)
+        let longest = lengths.iter().map(|&l| l as usize).max().unwrap_or(0);
+        let v_rev = self.mlp.reverse_weights(self.split(v).0, longest);
         let parts = fold_items(
             lengths.len(),
             || Ok(vec![0.0; d]),
             |total: &mut Result<Vec<f64>>, tau| {
                 let Ok(sum) = total else { return };
-                let theta: Vec<f64> = theta_prev
-                    .iter()
-                    .zip(v)
-                    .map(|(t, vi)| t + alphas[tau] * vi)
-                    .collect();
+                // θ(a_τ), in a buffer reused from trajectory to trajectory (every entry set).
+                let mut theta = Scratch::unset(d);
+                for ((x, t), vi) in theta.iter_mut().zip(theta_prev).zip(v) {
+                    *x = t + alphas[tau] * vi;
+                }
                 if let Err(e) = check_finite("theta_prev + alpha * v", &theta) {
                     *total = Err(e);
                     return;
@@ -439,6 +446,7 @@ impl<H: Head> Policy<H> {
                 let (_, delta) = self.terms(
                     &theta,
                     v,
+                    &v_rev,
                     self.rows(obs, &rows),
                     rows.len(),
                     self.acts(actions, &rows),
@@ -462,13 +470,14 @@ impl<H: Head> Policy<H> {
         &self,
         theta: &[f64],
         v: &[f64],
+        v_rev: &ReverseWeights<'_>,
         obs: &[f64],
         n: usize,
         actions: &[H::Action],
         weights: &[f64],
         starts: &[usize],
-    ) -> (Vec<f64>, Vec<f64>) {
-        let batch = Batch::new(self, theta, v, obs, actions, n);
+    ) -> (Scratch, Scratch) {
+        let batch = Batch::new(self, theta, v, v_rev, obs, actions, n);
         let parts = fold_chunks(
             n,
             || TermsPart::new(self.num_params()),
@@ -540,7 +549,7 @@ impl<H: Head> Policy<H> {
                 Piece {
                     traj: first,
                     c: 0.0,
-                    g: vec![0.0; d],
+                    g: Scratch::zeros(d),
                     starts_in_group: starts[first] == r.start,
                 }
             }
@@ -548,7 +557,7 @@ impl<H: Head> Policy<H> {
         let mut tail = (last != first && !inside(last)).then(|| Piece {
             traj: last,
             c: 0.0,
-            g: vec![0.0; d],
+            g: Scratch::zeros(d),
             starts_in_group: true,
         });
         let head_end = if head.is_some() {
@@ -688,7 +697,7 @@ impl<H: Head> Policy<H> {
         }
         self.mlp.dual_backward(
             &batch.theta_rev,
-            &batch.v_rev,
+            batch.v_rev,
             self.rows(batch.obs, r),
             n,
             &trace.outs,
@@ -705,9 +714,10 @@ struct Batch<'a, A> {
     v: &'a [f64],
     obs: &'a [f64],
     actions: &'a [A],
-    /// [`Mlp::reverse_weights`] of θ_mlp and v_mlp, for the reverse pass.
+    /// [`Mlp::reverse_weights`] of θ_mlp and v_mlp, for the reverse pass. v's is the caller's,
+    /// since `hapg_correction` evaluates every trajectory along the same v.
     theta_rev: ReverseWeights<'a>,
-    v_rev: ReverseWeights<'a>,
+    v_rev: &'a ReverseWeights<'a>,
 }
 
 impl<'a, A> Batch<'a, A> {
@@ -715,19 +725,19 @@ impl<'a, A> Batch<'a, A> {
         policy: &Policy<H>,
         theta: &'a [f64],
         v: &'a [f64],
+        v_rev: &'a ReverseWeights<'a>,
         obs: &'a [f64],
         actions: &'a [A],
         n: usize,
     ) -> Self {
         let (theta_mlp, _) = policy.split(theta);
-        let (v_mlp, _) = policy.split(v);
         Batch {
             theta,
             v,
             obs,
             actions,
             theta_rev: policy.mlp.reverse_weights(theta_mlp, n),
-            v_rev: policy.mlp.reverse_weights(v_mlp, n),
+            v_rev,
         }
     }
 }
@@ -744,7 +754,7 @@ struct Piece {
     /// Σ t_h over the rows seen so far.
     c: f64,
     /// Σ w_h ∇ℓ_h over the rows seen so far, in θ's layout.
-    g: Vec<f64>,
+    g: Scratch,
     /// Whether the trajectory's first row is in this group (then its last row settles it).
     starts_in_group: bool,
 }
@@ -752,18 +762,20 @@ struct Piece {
 /// What a group of consecutive chunks adds to `hapg_terms`.
 struct TermsPart {
     /// Value gradient of the rows whose trajectory is settled.
-    g: Vec<f64>,
+    g: Scratch,
     /// Tangent: Hv of every row, plus c_τ g_τ of the settled trajectories.
-    delta: Vec<f64>,
+    delta: Scratch,
     /// Unsettled trajectories, in row order.
     open: Vec<Piece>,
 }
 
 impl TermsPart {
     fn new(d: usize) -> Self {
+        // Reused buffers: `hapg_correction` makes a part for every trajectory, and fresh
+        // ones had their pages faulted in each time.
         TermsPart {
-            g: vec![0.0; d],
-            delta: vec![0.0; d],
+            g: Scratch::zeros(d),
+            delta: Scratch::zeros(d),
             open: Vec::new(),
         }
     }
@@ -773,7 +785,7 @@ impl TermsPart {
         add_into(&mut self.g, &piece.g);
         self.delta
             .iter_mut()
-            .zip(&piece.g)
+            .zip(piece.g.iter())
             .for_each(|(x, g)| *x += piece.c * g);
     }
 

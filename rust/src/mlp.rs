@@ -168,8 +168,11 @@ impl Mlp {
     /// on the rest of the call.
     pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
         let copy = (n > FEW).then(|| {
-            let mut out = vec![0.0; self.num_params];
-            for layer in &self.layers {
+            // Only the entries of the weights after the first layer's are set, and only they
+            // are read (`ReverseWeights::w`): the reverse passes take no gradient with respect
+            // to the observations, so they never multiply by W_0, most of a net's weights.
+            let mut out = Scratch::unset(self.num_params);
+            for layer in self.layers.iter().skip(1) {
                 let (fi, fo) = (layer.fan_in, layer.fan_out);
                 let w = layer.weights(theta);
                 let w_rev = &mut out[layer.offset..layer.offset + fi * fo];
@@ -351,8 +354,9 @@ pub struct ReverseWeights<'a> {
     /// θ_mlp, `W_l` in row order.
     theta: &'a [f64],
     /// θ_mlp's layout with every `W_l` in column order, for calls with chunks of more than
-    /// [`FEW`] samples.
-    copy: Option<Vec<f64>>,
+    /// [`FEW`] samples (a reused buffer: a fresh one had its pages faulted in on every call,
+    /// and `hapg_correction` makes one a trajectory).
+    copy: Option<Scratch>,
 }
 
 impl ReverseWeights<'_> {
@@ -361,6 +365,7 @@ impl ReverseWeights<'_> {
     /// (`fan_out`) of more than [`FEW`]. Elsewhere θ's own transposed view sends the product to
     /// the same kernel as before the copy existed, so its bits are unchanged.
     fn w(&self, layer: &Layer, n: usize) -> View<'_> {
+        debug_assert!(layer.offset > 0, "the first layer's W is not copied");
         let (fi, fo) = (layer.fan_in, layer.fan_out);
         match &self.copy {
             Some(copy) if n > FEW && fo > FEW => view(layer.weights(copy), fi, fo),
@@ -446,14 +451,15 @@ mod tests {
             .collect()
     }
 
-    /// The column-order copy holds `W_l` itself: the same entries as θ's transposed view.
+    /// The column-order copy holds `W_l` itself: the same entries as θ's transposed view, for
+    /// every layer a reverse pass multiplies by (all but the first).
     #[test]
     fn reverse_weights_copy_is_w_in_column_order() {
         let mlp = Mlp::new(&[5, 7, 9, 2]).expect("valid sizes");
         let theta = values(mlp.num_params(), 3);
         let rev = mlp.reverse_weights(&theta, 100);
         assert!(rev.copy.is_some());
-        for layer in &mlp.layers {
+        for layer in mlp.layers.iter().skip(1) {
             let (copied, in_place) = (rev.w(layer, 100), rev.w(layer, FEW));
             if layer.fan_out > FEW {
                 assert_eq!(
