@@ -338,18 +338,17 @@ impl<H: Head> Policy<H> {
         let d = self.num_params();
         let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
         let batch = Batch::new(self, theta, v, &v_rev, obs, actions, n);
-        let mut sums = sum_over_chunks(n, 2 * d, |r, acc| {
+        Ok(sum_over_chunks(n, d, |r, hv| {
             let trace = self.dual_forward(theta, v, obs, actions, &r);
-            let (g, hv) = acc.split_at_mut(d);
             let zeros = vec![0.0; r.len()];
+            // Only the tangent, Hv, is wanted.
             let mut sinks = [ValueSink {
                 cols: 0..r.len(),
-                grad: g,
+                grad: None,
             }];
             let w = &weights[r.clone()];
             self.dual_backward(&batch, &r, &trace, w, &zeros, &mut sinks, hv);
-        });
-        Ok(sums.split_off(d))
+        }))
     }
 
     /// `(g, δ)` with `g = Σ_i w_i ∇ℓ_i` and `δ = Σ_τ Δ(θ; τ, v)`, where eq. (15) for one
@@ -384,7 +383,7 @@ impl<H: Head> Policy<H> {
         check_lengths(lengths, n)?;
         let starts = trajectory_starts(lengths);
         let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
-        let (g, delta) = self.terms(theta, v, &v_rev, obs, n, actions, weights, &starts);
+        let (g, delta) = self.terms(theta, v, &v_rev, obs, n, actions, weights, &starts, true);
         Ok((g.into_vec(), delta.into_vec()))
     }
 
@@ -452,6 +451,7 @@ impl<H: Head> Policy<H> {
                     self.acts(actions, &rows),
                     &weights[rows.clone()],
                     &[0, rows.len()],
+                    false, // only δ is wanted
                 );
                 add_into(sum, &delta);
             },
@@ -465,6 +465,8 @@ impl<H: Head> Policy<H> {
     }
 
     /// `(g, δ)` of [`Policy::hapg_terms`] on checked input; `starts` bounds the trajectories.
+    /// Without `want_g`, g is not computed for the trajectories that lie inside one chunk (the
+    /// returned g is then meaningless), which spares their value products.
     #[allow(clippy::too_many_arguments)]
     fn terms(
         &self,
@@ -476,12 +478,13 @@ impl<H: Head> Policy<H> {
         actions: &[H::Action],
         weights: &[f64],
         starts: &[usize],
+        want_g: bool,
     ) -> (Scratch, Scratch) {
         let batch = Batch::new(self, theta, v, v_rev, obs, actions, n);
         let parts = fold_chunks(
             n,
             || TermsPart::new(self.num_params()),
-            |part, r| self.hapg_terms_chunk(&batch, weights, starts, r, part),
+            |part, r| self.hapg_terms_chunk(&batch, weights, starts, r, part, want_g),
         );
         // Add up the groups in order, settling the trajectories that crossed group borders.
         let mut parts = parts.into_iter();
@@ -516,6 +519,7 @@ impl<H: Head> Policy<H> {
         starts: &[usize],
         r: Range<usize>,
         part: &mut TermsPart,
+        want_g: bool,
     ) {
         let trace = self.dual_forward(batch.theta, batch.v, batch.obs, batch.actions, &r);
         let local = |row: usize| row - r.start;
@@ -575,20 +579,21 @@ impl<H: Head> Policy<H> {
             piece.c += c_of(first);
             sinks.push(ValueSink {
                 cols: 0..head_end,
-                grad: &mut piece.g,
+                grad: Some(&mut piece.g),
             });
         }
         if head_end < tail_start {
+            // The settled rows' value is g, which hapg_correction does not want.
             sinks.push(ValueSink {
                 cols: head_end..tail_start,
-                grad: &mut part.g,
+                grad: want_g.then_some(&mut part.g[..]),
             });
         }
         if let Some(piece) = tail.as_mut() {
             piece.c += c_of(last);
             sinks.push(ValueSink {
                 cols: tail_start..r.len(),
-                grad: &mut piece.g,
+                grad: Some(&mut piece.g),
             });
         }
         self.dual_backward(
@@ -673,9 +678,20 @@ impl<H: Head> Policy<H> {
         let mut adj = Scratch::zeros(2 * k * n);
         let (adj_tan, adj_val) = adj.split_at_mut(k * n);
         let mut mlp_sinks = Vec::with_capacity(sinks.len());
+        let mut unwanted = Vec::new(); // the head's value share for a sink that wants none
         for sink in sinks.iter_mut() {
             let cols = sink.cols.clone();
-            let (grad_mlp, grad_extra) = sink.grad.split_at_mut(d_mlp);
+            let (grad_mlp, grad_extra) = match sink.grad.as_deref_mut() {
+                Some(grad) => {
+                    let (grad_mlp, grad_extra) = grad.split_at_mut(d_mlp);
+                    (Some(grad_mlp), grad_extra)
+                }
+                None => {
+                    unwanted.clear();
+                    unwanted.resize(extra.len(), 0.0);
+                    (None, &mut unwanted[..])
+                }
+            };
             let span = cols.start * k..cols.end * k;
             self.head.dual_seed(
                 &out[span.clone()],

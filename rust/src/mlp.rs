@@ -287,10 +287,13 @@ impl Mlp {
             let (gw_dot, gb_dot) = grad_dot[span.clone()].split_at_mut(fi * fo);
             let (adj_tan, adj_val) = adj.split_at(fo * n);
             let input_val = if l == 0 { x } else { &outs[l - 1][..fi * n] };
-            // value: G Aᵀ, over each sink's columns
+            // value: G Aᵀ, over each sink's columns (none for a sink whose value is not wanted)
             for sink in sinks.iter_mut() {
+                let Some(grad) = sink.grad.as_deref_mut() else {
+                    continue;
+                };
                 let (c0, c1) = (sink.cols.start, sink.cols.end);
-                let (gw, gb) = sink.grad[span.clone()].split_at_mut(fi * fo);
+                let (gw, gb) = grad[span.clone()].split_at_mut(fi * fo);
                 let g_cols = &adj_val[c0 * fo..c1 * fo];
                 let a_cols = &input_val[c0 * fi..c1 * fi];
                 gemm(
@@ -378,8 +381,10 @@ impl ReverseWeights<'_> {
 pub struct ValueSink<'a> {
     /// Chunk-local columns (samples) whose gradient goes here.
     pub cols: std::ops::Range<usize>,
-    /// A buffer in θ_mlp's layout.
-    pub grad: &'a mut [f64],
+    /// A buffer in θ_mlp's layout, or None where the caller wants only the tangent: the value
+    /// products are then not made (the tangent does not depend on them), a fifth of a dual
+    /// reverse pass's multiply-adds on Table 1's nets.
+    pub grad: Option<&'a mut [f64]>,
 }
 
 // The elementwise loops of the passes, compiled for AVX2 where the CPU has it: built for the
@@ -497,7 +502,7 @@ mod tests {
                 let (mut value, mut tangent) = (vec![0.0; d], vec![0.0; d]);
                 let mut sinks = [ValueSink {
                     cols: 0..n,
-                    grad: &mut value,
+                    grad: Some(&mut value),
                 }];
                 let (theta_rev, v_rev) =
                     (mlp.reverse_weights(&theta, n), mlp.reverse_weights(&v, n));
