@@ -384,7 +384,8 @@ impl<H: Head> Policy<H> {
         let starts = trajectory_starts(lengths);
         let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
         let (g, delta) = self.terms(theta, v, &v_rev, obs, n, actions, weights, &starts, true);
-        Ok((g.into_vec(), delta.into_vec()))
+        // Copies of d values: the buffers, perhaps larger, go back to the thread's spares.
+        Ok((g.to_vec(), delta.to_vec()))
     }
 
     /// `Σ_τ Δ(θ_prev + a_τ v; τ, v)` of eq. (15): each trajectory τ is evaluated at its own
@@ -650,7 +651,8 @@ impl<H: Head> Policy<H> {
     }
 
     /// The reverse pass of `f = Σ_j (s_j + ε ṡ_j) ℓ_j(θ + εv)` over the chunk `r`: adds the
-    /// tangent of ∂f/∂θ into `grad_dot`, and the value of each column's share into its sink.
+    /// tangent of ∂f/∂θ into `grad_dot`, and the value of each column's share into its sink
+    /// (none into a sink without a buffer, whose value products are not made).
     #[allow(clippy::too_many_arguments)]
     fn dual_backward(
         &self,
@@ -900,4 +902,90 @@ pub fn check_continuous_actions(
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_values::values;
+
+    fn bits(x: &[f64]) -> Vec<u64> {
+        x.iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// Spare buffers full of NaN from earlier use change no bit of `hvp`, `hapg_terms` or
+    /// `hapg_correction`: the reused buffers (the reverse pass's copy of the weights, which
+    /// leaves the first layer's unset, θ(a) of each trajectory, the groups' parts) are read
+    /// only where they were written. A layer after the first is wider than FEW, so that the
+    /// copy is read; the lengths put trajectories inside a chunk, across chunk borders, over
+    /// several chunks, and at FEW rows or fewer.
+    #[test]
+    fn stale_spares_change_no_batched_result() {
+        let policy = Policy::gaussian(5, &[8, 7], 6).expect("valid sizes");
+        let d = policy.num_params();
+        let d_mlp = policy.mlp.num_params();
+        let theta_values = values(d, 1);
+        let theta = policy
+            .params("theta", theta_values.clone())
+            .expect("finite");
+        let v = values(d, 2);
+        for lengths in [
+            vec![3i64, 130, 4, 300, 9],
+            vec![2, 2],
+            vec![517],
+            vec![60, 70],
+        ] {
+            let n = lengths.iter().sum::<i64>() as usize;
+            let (obs, actions, weights) = (values(5 * n, 3), values(6 * n, 4), values(n, 5));
+            let alphas: Vec<f64> = (0..lengths.len()).map(|i| 0.3 + 0.1 * i as f64).collect();
+            let run = || {
+                crate::parallel::set_caller_only(true); // this thread's spares only
+                let hv = policy
+                    .hvp(&theta, &obs, &[n, 5], &actions, &weights, &[n], &v)
+                    .expect("valid input");
+                let (g, delta) = policy
+                    .hapg_terms(
+                        &theta,
+                        &obs,
+                        &[n, 5],
+                        &actions,
+                        &weights,
+                        &[n],
+                        &lengths,
+                        &v,
+                    )
+                    .expect("valid input");
+                let correction = policy
+                    .hapg_correction(
+                        &theta_values,
+                        &v,
+                        &alphas,
+                        &obs,
+                        &[n, 5],
+                        &actions,
+                        &weights,
+                        &[n],
+                        &lengths,
+                    )
+                    .expect("valid input");
+                crate::parallel::set_caller_only(false);
+                [bits(&hv), bits(&g), bits(&delta), bits(&correction)]
+            };
+            // On a new thread, whose list of spares is empty, no stale value can reach them.
+            let fresh = std::thread::scope(|scope| scope.spawn(run).join().expect("no panic"));
+            for part in &fresh {
+                assert!(part.iter().all(|b| f64::from_bits(*b).is_finite()));
+            }
+            let sizes: [&dyn Fn(usize) -> usize; 4] = [
+                &|i| d_mlp + i,
+                &|i| d + i,
+                &|i| 16 * (i + 1) * n.min(128),
+                &|i| (i + 1) * d,
+            ];
+            for size in sizes {
+                crate::scratch::fill_spares_with_nan(size);
+                assert_eq!(fresh, run(), "lengths {lengths:?}");
+            }
+        }
+    }
 }

@@ -159,15 +159,15 @@ impl Mlp {
     /// θ_mlp's weight matrices as the reverse passes of a call on `n` samples read them.
     ///
     /// The reverse passes multiply by `W_l`, and θ holds `W_l` in row order. For calls with
-    /// chunks that the blocked products take, θ_mlp is copied once per call with each `W_l` in
-    /// column order, since those products read their left operand by columns and would
+    /// chunks that the blocked products take, θ_mlp is copied once per call with each `W_l`
+    /// after the first (which no reverse pass multiplies by) in column order, since those products read their left operand by columns and would
     /// otherwise copy it for every chunk (4 % of a Walker2d-net `hapg_terms` at N = 5000 under
     /// `perf record` of `benchmarks/time_terms.py`, before the copy existed). A chunk of a
     /// handful of samples (a small call, or the last chunk of a larger one) reads θ in place,
     /// as it did before the copy existed, so that its products, and their bits, do not depend
     /// on the rest of the call.
     pub fn reverse_weights<'a>(&self, theta: &'a [f64], n: usize) -> ReverseWeights<'a> {
-        let copy = (n > FEW).then(|| {
+        let copy = (n > FEW && self.layers.len() > 1).then(|| {
             // Only the entries of the weights after the first layer's are set, and only they
             // are read (`ReverseWeights::w`): the reverse passes take no gradient with respect
             // to the observations, so they never multiply by W_0, most of a net's weights.
@@ -266,7 +266,8 @@ impl Mlp {
     /// Dual reverse pass. `outs` comes from [`Mlp::dual_forward`]; `adj_out` `(out, 2n)` is the
     /// dual adjoint of the output, `[tangent | value]`, and is consumed. Adds the tangent of
     /// ∂f/∂θ_mlp into `grad_dot`, and the value of each sample's share of ∂f/∂θ_mlp into the sink
-    /// whose columns hold that sample (the sinks split `0..n` into consecutive ranges).
+    /// whose columns hold that sample (the sinks split `0..n` into consecutive ranges); a sink
+    /// without a buffer gets no value, and its products are not made.
     /// `theta_rev` and `v_rev` are [`Mlp::reverse_weights`] of θ_mlp and v_mlp.
     #[allow(clippy::too_many_arguments)]
     pub fn dual_backward(
@@ -356,9 +357,10 @@ impl Mlp {
 pub struct ReverseWeights<'a> {
     /// θ_mlp, `W_l` in row order.
     theta: &'a [f64],
-    /// θ_mlp's layout with every `W_l` in column order, for calls with chunks of more than
-    /// [`FEW`] samples (a reused buffer: a fresh one had its pages faulted in on every call,
-    /// and `hapg_correction` makes one a trajectory).
+    /// θ_mlp's layout with every `W_l` but the first in column order, for calls with chunks of
+    /// more than [`FEW`] samples; the first layer's weights and the biases are not set (a
+    /// reused buffer: a fresh one had its pages faulted in on every call, and
+    /// `hapg_correction` makes one a trajectory).
     copy: Option<Scratch>,
 }
 
@@ -487,7 +489,7 @@ mod tests {
     }
 
     /// Spare buffers full of NaN from earlier use change no result of the dual passes: every
-    /// buffer handed out by `Scratch::unset` is written before it is read.
+    /// entry of a buffer handed out by `Scratch::unset` that a pass reads, it has written.
     #[test]
     fn stale_spares_change_nothing() {
         let mlp = Mlp::new(&[4, 9, 6, 3]).expect("valid sizes");
@@ -519,7 +521,13 @@ mod tests {
                 let last: Vec<f64> = outs.last().expect("a layer").to_vec();
                 (last, value, tangent)
             };
-            let fresh = run();
+            // On a new thread, whose list of spares is empty, no stale value can reach the
+            // result (here, the NaN buffers of the n before would reach both runs alike).
+            let fresh = std::thread::scope(|scope| scope.spawn(run).join().expect("no panic"));
+            assert!(
+                fresh.2.iter().all(|x| x.is_finite()),
+                "n = {n}: a fresh run is finite"
+            );
             // Fill this thread's list of spares with NaN buffers of every size.
             crate::scratch::fill_spares_with_nan(|i| 16 * (i + 1) * n);
             let again = run();

@@ -22,7 +22,8 @@ thread_local! {
 }
 
 impl Scratch {
-    /// `len` values left from earlier use: only for outputs that are then set entry by entry.
+    /// `len` values left from earlier use: only for buffers whose every entry that is read is
+    /// set first.
     pub fn unset(len: usize) -> Self {
         let spare = SPARE.with(|list| {
             let mut list = list.borrow_mut();
@@ -50,19 +51,9 @@ impl Scratch {
     }
 }
 
-impl Scratch {
-    /// The values, as a vector the caller keeps (it does not go back to the list).
-    pub fn into_vec(mut self) -> Vec<f64> {
-        std::mem::take(&mut self.0)
-    }
-}
-
 impl Drop for Scratch {
     fn drop(&mut self) {
         let values = std::mem::take(&mut self.0);
-        if values.capacity() == 0 {
-            return; // taken by `into_vec`, or never allocated
-        }
         // `try_with`: a thread that is exiting has no list left to give back to.
         let _ = SPARE.try_with(|list| {
             let mut list = list.borrow_mut();

@@ -353,7 +353,12 @@ fn bad_input_is_an_error_not_a_panic() {
 fn hapg_correction_evaluates_each_trajectory_at_its_own_theta() {
     let mut rng = Rng(11);
     let n = 3 * hapg_core::parallel::CHUNK + 40;
-    let (policy, case) = gaussian_case(&mut rng, &[5], n, 150);
+    // A second layer wider than FEW, so that the reverse pass reads its weights' copy; fixed
+    // lengths, so that some trajectories lie inside a chunk (only δ is wanted of them), some
+    // cross chunk borders, one is over a chunk long, and one has no more than FEW rows.
+    let (policy, mut case) = gaussian_case(&mut rng, &[8, 7], n, 150);
+    case.lengths = vec![2, 141, 3, 130, 60, 88];
+    assert_eq!(case.lengths.iter().sum::<i64>() as usize, n);
     let obs_dim = policy.obs_dim();
     let alphas: Vec<f64> = case
         .lengths
