@@ -384,6 +384,7 @@ impl<H: Head> Policy<H> {
         let starts = trajectory_starts(lengths);
         let v_rev = self.mlp.reverse_weights(self.split(v).0, n);
         let (g, delta) = self.terms(theta, v, &v_rev, obs, n, actions, weights, &starts, true);
+        let g = g.expect("g was wanted");
         // Copies of d values: the buffers, perhaps larger, go back to the thread's spares.
         Ok((g.to_vec(), delta.to_vec()))
     }
@@ -466,8 +467,8 @@ impl<H: Head> Policy<H> {
     }
 
     /// `(g, δ)` of [`Policy::hapg_terms`] on checked input; `starts` bounds the trajectories.
-    /// Without `want_g`, g is not computed for the trajectories that lie inside one chunk (the
-    /// returned g is then meaningless), which spares their value products.
+    /// Without `want_g` there is no g, and the trajectories that lie inside one chunk make no
+    /// value products (a trajectory across chunk borders needs its value gradient for δ).
     #[allow(clippy::too_many_arguments)]
     fn terms(
         &self,
@@ -480,12 +481,12 @@ impl<H: Head> Policy<H> {
         weights: &[f64],
         starts: &[usize],
         want_g: bool,
-    ) -> (Scratch, Scratch) {
+    ) -> (Option<Scratch>, Scratch) {
         let batch = Batch::new(self, theta, v, v_rev, obs, actions, n);
         let parts = fold_chunks(
             n,
-            || TermsPart::new(self.num_params()),
-            |part, r| self.hapg_terms_chunk(&batch, weights, starts, r, part, want_g),
+            || TermsPart::new(self.num_params(), want_g),
+            |part, r| self.hapg_terms_chunk(&batch, weights, starts, r, part),
         );
         // Add up the groups in order, settling the trajectories that crossed group borders.
         let mut parts = parts.into_iter();
@@ -500,7 +501,9 @@ impl<H: Head> Policy<H> {
             .into_iter()
             .for_each(|piece| total.push_piece(piece));
         for part in parts {
-            add_into(&mut total.g, &part.g);
+            if let (Some(total_g), Some(part_g)) = (total.g.as_deref_mut(), part.g.as_deref()) {
+                add_into(total_g, part_g);
+            }
             add_into(&mut total.delta, &part.delta);
             part.open
                 .into_iter()
@@ -520,7 +523,6 @@ impl<H: Head> Policy<H> {
         starts: &[usize],
         r: Range<usize>,
         part: &mut TermsPart,
-        want_g: bool,
     ) {
         let trace = self.dual_forward(batch.theta, batch.v, batch.obs, batch.actions, &r);
         let local = |row: usize| row - r.start;
@@ -584,10 +586,10 @@ impl<H: Head> Policy<H> {
             });
         }
         if head_end < tail_start {
-            // The settled rows' value is g, which hapg_correction does not want.
+            // The settled rows' value goes to g, if there is one (hapg_correction has none).
             sinks.push(ValueSink {
                 cols: head_end..tail_start,
-                grad: want_g.then_some(&mut part.g[..]),
+                grad: part.g.as_deref_mut(),
             });
         }
         if let Some(piece) = tail.as_mut() {
@@ -779,8 +781,8 @@ struct Piece {
 
 /// What a group of consecutive chunks adds to `hapg_terms`.
 struct TermsPart {
-    /// Value gradient of the rows whose trajectory is settled.
-    g: Scratch,
+    /// Value gradient of the rows whose trajectory is settled, if it is wanted.
+    g: Option<Scratch>,
     /// Tangent: Hv of every row, plus c_τ g_τ of the settled trajectories.
     delta: Scratch,
     /// Unsettled trajectories, in row order.
@@ -788,11 +790,11 @@ struct TermsPart {
 }
 
 impl TermsPart {
-    fn new(d: usize) -> Self {
+    fn new(d: usize, want_g: bool) -> Self {
         // Reused buffers: `hapg_correction` makes a part for every trajectory, and fresh
         // ones had their pages faulted in each time.
         TermsPart {
-            g: Scratch::zeros(d),
+            g: want_g.then(|| Scratch::zeros(d)),
             delta: Scratch::zeros(d),
             open: Vec::new(),
         }
@@ -800,7 +802,9 @@ impl TermsPart {
 
     /// Adds a complete trajectory's `g_τ` to `g` and `c_τ g_τ` to `δ`.
     fn settle(&mut self, piece: Piece) {
-        add_into(&mut self.g, &piece.g);
+        if let Some(g) = self.g.as_deref_mut() {
+            add_into(g, &piece.g);
+        }
         self.delta
             .iter_mut()
             .zip(piece.g.iter())
