@@ -384,8 +384,8 @@ pub struct ValueSink<'a> {
     /// Chunk-local columns (samples) whose gradient goes here.
     pub cols: std::ops::Range<usize>,
     /// A buffer in θ_mlp's layout, or None where the caller wants only the tangent: the value
-    /// products are then not made (the tangent does not depend on them), a fifth of a dual
-    /// reverse pass's multiply-adds on Table 1's nets.
+    /// products are then not made (the tangent does not depend on them): of a whole dual
+    /// pass's GEMM multiply-adds, 21 % on the Humanoid net and 12.5 % on Walker2d's.
     pub grad: Option<&'a mut [f64]>,
 }
 
