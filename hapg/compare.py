@@ -28,12 +28,12 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
-from hapg.config import RunConfig
+from hapg.config import RunConfig, setting_defaults
 from hapg.presets import make_config, settings_for, task_name
 from hapg.sampling import (
     UNGUARDED_EXIT,
@@ -157,7 +157,7 @@ def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
     ignore = {"total_steps"}  # a longer budget continues the same run
     # A setting added to hapg after the run was made has its default value there, and a run
     # made before the methods shared the axes has its method's own (RunConfig.from_dict).
-    defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
+    defaults = setting_defaults()
     if isinstance(existing, dict) and "correction" not in existing:
         try:
             known = {k: v for k, v in existing.items() if k in defaults or k in ("env", "algo")}

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Any
 
 from hapg.methods import (
@@ -24,8 +25,8 @@ from hapg.returns import PSI_KINDS
 #: Settings every method uses; the others belong to an axis setting (:func:`used_settings`).
 COMMON_SETTINGS = (
     "env", "algo", "seed", "total_steps", "horizon", "hidden_sizes", "init_std", "gamma",
-    "psi", "baseline", "center_adv", "workers", "checkpoint_every", "diagnostics_every",
-    "diagnostics_probes", *(axis for axis in AXES if axis != "is_weights"),
+    "psi", "baseline", "center_adv", "workers", "checkpoint_every", "checkpoint_min_seconds",
+    "diagnostics_every", "diagnostics_probes", *(axis for axis in AXES if axis != "is_weights"),
 )  # fmt: skip
 
 
@@ -64,6 +65,14 @@ def method_name(algo: str, settings: Mapping[str, Any] | None = None) -> str:
         if settings.get("self_normalize"):
             name += "-selfnorm"
     return name
+
+
+def setting_defaults() -> dict[str, Any]:
+    """Each RunConfig setting's default, as JSON gives it back (lists for tuples): what a run
+    recorded before the setting existed ran with."""
+    return json.loads(
+        json.dumps({f.name: f.default for f in fields(RunConfig) if f.default is not MISSING})
+    )
 
 
 def used_settings(config: RunConfig) -> set[str]:
@@ -180,7 +189,14 @@ class RunConfig:
     workers: int = 2
     """Sampler worker processes (0 samples in the main process). Part of the seed's meaning."""
     checkpoint_every: int = 10
-    """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+    """Iterations between checkpoints (one is also written at the end, on Ctrl-C or SIGTERM,
+    and when an error stops the run)."""
+    checkpoint_min_seconds: float = 30.0
+    """The least wall time between two checkpoints: one that falls due sooner after the last
+    is skipped (0: none is). Short iterations (Reacher's 500 probes take a fiftieth of a
+    second) would otherwise pay for a flush to disk many times a second. A run killed without
+    a chance to save (SIGKILL, a power cut) loses at most about this long plus
+    ``checkpoint_every`` iterations; where it stops, its numbers are the same."""
     diagnostics_every: int = 0
     """Every K iterations (0: never), compare the gradient estimate the iteration stepped along
     with an independent large-batch gradient at the same θ, and log the cosine and relative
@@ -267,6 +283,11 @@ class RunConfig:
             )
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every: expected 1 or more, got {self.checkpoint_every}")
+        if not 0.0 <= self.checkpoint_min_seconds < float("inf"):
+            raise ValueError(
+                "checkpoint_min_seconds: expected 0 or more seconds, got "
+                f"{self.checkpoint_min_seconds}"
+            )
         if self.workers < 0:
             raise ValueError(f"workers: expected 0 or more, got {self.workers}")
         if not self.restart_noise >= 0.0:

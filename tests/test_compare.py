@@ -199,7 +199,8 @@ def test_a_ray_job_whose_worker_dies_once_resumes_from_its_checkpoint(tmp_path, 
     from envs_for_tests import CRASH_ONCE_ID, CRASH_ONCE_VARIABLE
 
     monkeypatch.chdir(tmp_path)  # as above: not the checkout's root
-    settings = {**HAPG_TINY, "checkpoint_every": 2}  # 10 iterations; checkpoints at 2, 4, ...
+    # 10 iterations; checkpoints at 2, 4, ...
+    settings = {**HAPG_TINY, "checkpoint_every": 2, "checkpoint_min_seconds": 0.0}
 
     def study(out: Path) -> hapg.compare.Study:
         return plan_study([f"envs_for_tests:{CRASH_ONCE_ID}"], ["hapg"], [0], out,

@@ -324,3 +324,20 @@ def test_summaries_that_would_collide_or_be_read_twice_are_refused(tmp_path):
     renamed = Study(other.out, [replace(job, method="reinforce@small") for job in other.jobs])
     assert run_study(renamed, jobs=1, summaries=tmp_path / "s")[0].status == "skipped"
     assert len(list((tmp_path / "s").iterdir())) == 2
+
+
+def test_a_summary_from_before_a_setting_existed_matches_the_same_run_with_its_default(tmp_path):
+    # A summary written before hapg had checkpoint_min_seconds lacks it; the run it came from
+    # ran with the default, so summarizing that run again is the same run, not another one.
+    study = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=800,
+                       settings={"batch_size": 400})  # fmt: skip
+    run_study(study, jobs=1, summaries=tmp_path / "s")
+    [path] = (tmp_path / "s").iterdir()
+    old = json.loads(path.read_text())
+    del old["config"]["checkpoint_min_seconds"]
+    path.write_text(json.dumps(old))
+    write_summary(study.jobs[0].run_dir, tmp_path / "s", "reinforce")  # no error
+    old["config"]["checkpoint_min_seconds"] = 5.0  # another value is another setting
+    path.write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"other settings \(checkpoint_min_seconds\)"):
+        write_summary(study.jobs[0].run_dir, tmp_path / "s", "reinforce")

@@ -37,8 +37,9 @@ def _rows(run_dir: Path) -> list[dict[str, str]]:
 
 def _small(algo: type[hapg.algos.Algorithm], run_dir: Path | None, **kw) -> hapg.algos.Algorithm:
     settings = dict(
-        seed=3, verbose=0, workers=0, run_dir=run_dir, baseline="linear", checkpoint_every=2
-    )
+        seed=3, verbose=0, workers=0, run_dir=run_dir, baseline="linear", checkpoint_every=2,
+        checkpoint_min_seconds=0.0,
+    )  # fmt: skip
     settings.update(kw)
     if algo is hapg.HAPG:
         settings.setdefault("m0", 600)
@@ -418,6 +419,29 @@ def test_a_stop_signal_while_an_iteration_is_written_waits_for_its_end(signum):
         assert signal.getsignal(signum) is stop
     finally:
         signal.signal(signum, previous)
+
+
+@pytest.mark.parametrize("min_seconds", [0.0, 3600.0])
+def test_checkpoints_that_fall_due_too_soon_after_the_last_are_skipped(tmp_path, min_seconds):
+    # checkpoint_every=1: one falls due at every iteration. With an hour between them, none is
+    # written during a run of seconds; the run's end writes its last iteration all the same.
+    run_dir = tmp_path / "run"
+    seen: list[int | None] = []
+
+    def saved_iteration(algo: hapg.algos.Algorithm) -> None:
+        path = run_dir / "checkpoint.npz"
+        seen.append(load_checkpoint(path)[1]["iteration"] if path.exists() else None)
+
+    run = _small(hapg.REINFORCE, run_dir, checkpoint_every=1, checkpoint_min_seconds=min_seconds)
+    run.learn(4 * 400, callback=saved_iteration)
+    assert seen == ([1, 2, 3, 4] if min_seconds == 0.0 else [None] * 4)
+    assert load_checkpoint(run_dir)[1]["iteration"] == 4
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_checkpoint_min_seconds_must_be_a_finite_time(bad):
+    with pytest.raises(ValueError, match="checkpoint_min_seconds: expected 0 or more seconds"):
+        hapg.REINFORCE("CartPole", verbose=0, checkpoint_min_seconds=bad)
 
 
 def test_resuming_from_the_previous_checkpoint_keeps_it_as_the_fallback(tmp_path):

@@ -175,6 +175,7 @@ def test_resume_accepts_the_runs_own_flags_and_names_a_different_one(tmp_path):
 
 def _run_with_two_checkpoints(run_dir: Path) -> None:
     hapg.HAPG("CartPole", verbose=0, workers=0, m0=500, m=100, checkpoint_every=1,
+              checkpoint_min_seconds=0.0,
               run_dir=run_dir).learn(900)  # fmt: skip
     assert (run_dir / PREVIOUS_CHECKPOINT_NAME).exists()
 

@@ -174,6 +174,9 @@ class Algorithm:
         # The iteration of the run folder's checkpoint.npz, when this run wrote it or was
         # loaded from it: its next save then keeps that file as checkpoint-previous.npz.
         self._saved_iteration: int | None = None
+        # When this process last wrote the run folder's checkpoint (time.monotonic()), for
+        # checkpoint_min_seconds; a run starts the clock when it starts.
+        self._saved_at = time.monotonic()
         probe = make_env(self.env_source, config.horizon)
         self.env_info = describe_env(probe, config.horizon)
         probe.close()
@@ -366,6 +369,7 @@ class Algorithm:
         self.logger = logger
         bar = self._make_progress_bar(total)
         learn_started = time.perf_counter()
+        self._saved_at = time.monotonic()
         started = time.perf_counter() - self.elapsed_seconds
         steps_at_start = self.num_timesteps
         sampler = Sampler(
@@ -428,6 +432,7 @@ class Algorithm:
                     if (
                         self.run_dir is not None
                         and self.iteration % self.config.checkpoint_every == 0
+                        and time.monotonic() - self._saved_at >= self.config.checkpoint_min_seconds
                     ):
                         self._save_run_checkpoint()
                     consistent = True
@@ -576,6 +581,7 @@ class Algorithm:
         earlier = saved is not None and saved != self.iteration
         self._save(self.run_dir / CHECKPOINT_NAME, keep_previous=earlier)
         self._saved_iteration = self.iteration
+        self._saved_at = time.monotonic()
 
     def _save(self, path: Path, keep_previous: bool) -> None:
         state = self._get_state()
