@@ -54,16 +54,21 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 import hapg
 
-# Float64 everywhere: the peers must reproduce hapg to 1e-9, which float32 cannot.
-jax.config.update("jax_enable_x64", True)
+try:  # the bench extras; --help and --only baseline (against numpy) do without them
+    import jax
+    import jax.numpy as jnp
+    import torch
+except ImportError as missing:
+    PEERS_MISSING: str | None = f"{missing} (pip install '.[bench]')"
+else:
+    PEERS_MISSING = None
+    # Float64 everywhere: the peers must reproduce hapg to 1e-9, which float32 cannot.
+    jax.config.update("jax_enable_x64", True)
 # torch.func.jvp loads torch's forward-AD decompositions through torch.jit.script, which warns
 # that it is deprecated; that is torch's own business, not this benchmark's.
 warnings.filterwarnings(
@@ -923,12 +928,16 @@ def machine_info() -> str:
     nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE") if k in os.environ}
     env_str = f" | env {env}" if env else ""
+    peers = (
+        "torch and jax not installed | "
+        if PEERS_MISSING is not None
+        else f"torch {torch.__version__} ({torch.get_num_threads()} threads) | "
+        f"jax {jax.__version__} ({jax.devices()[0].platform}, x64) | "
+    )
     return (
         f"machine: {cpu_model()} | nproc {nproc} | python {platform.python_version()} | "
         f"hapg {hapg.__version__} ({hapg.num_threads()} threads) | "
-        f"torch {torch.__version__} ({torch.get_num_threads()} threads) | "
-        f"jax {jax.__version__} ({jax.devices()[0].platform}, x64) | numpy {np.__version__}"
-        f"{env_str}"
+        f"{peers}numpy {np.__version__}{env_str}"
     )
 
 
@@ -1322,10 +1331,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         "only the baseline-fit cells",
     )
     args = parser.parse_args(argv)
+    if PEERS_MISSING is not None and args.only != "baseline":
+        parser.error(f"PyTorch and JAX are needed for this comparison: {PEERS_MISSING}")
     timing = QUICK if args.quick else FULL
     sizes = args.sizes or [n for n in SIZES if not (args.quick and n > 5000)]
 
-    torch.set_num_threads(TORCH_THREADS)
+    if PEERS_MISSING is None:
+        torch.set_num_threads(TORCH_THREADS)
     print(machine_info())
     # The GEMM rate is only the ceiling; see numpy_gemm_rate about the OPENBLAS_* variables.
     gemm = least_loaded("numpy GEMM", lambda: numpy_gemm_rate(timing), args.retries)

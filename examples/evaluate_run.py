@@ -16,7 +16,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args()
 
-    model = hapg.load(args.run_dir)
+    try:
+        model = hapg.load(args.run_dir)
+    except (OSError, ValueError) as e:  # no such folder, or not a hapg checkpoint
+        raise SystemExit(f"evaluate_run.py: {e}") from None
     print(f"{model.name} on {model.config.env}: {model.num_timesteps} system probes trained")
     for deterministic in (True, False):
         mean, std = model.evaluate(episodes=args.episodes, deterministic=deterministic)

@@ -33,7 +33,9 @@ QUICK_BUDGETS = {"Walker2d-v5": 1_000_000, "Humanoid-v5": 300_000, "HumanoidStan
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/figure1")
-    parser.add_argument("--quick", action="store_true", help="3 seeds, shorter runs (~1 hour)")
+    parser.add_argument(
+        "--quick", action="store_true", help="3 seeds, shorter runs (about 22 minutes on 2 cores)"
+    )
     parser.add_argument("--seeds", type=int, help="seeds 0..N-1 (10; --quick: 3)")
     parser.add_argument("--tasks", nargs="+", default=TASKS, help="a subset of the six tasks")
     parser.add_argument("--total-steps", type=int, help="one budget for every run")

@@ -13,6 +13,7 @@ __all__ = [
     "GaussianMLP",
     "GaussianStepper",
     "NonFiniteObservation",
+    "__git_commit__",
     "__version__",
     "linear_baseline_fit",
     "linear_baseline_predict",
@@ -24,6 +25,7 @@ __all__ = [
 ]
 
 __version__: str
+__git_commit__: str  # the commit the extension was built from; empty outside a checkout
 CHUNK: int
 
 _F64 = NDArray[np.float64]

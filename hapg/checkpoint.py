@@ -78,9 +78,13 @@ def load_checkpoint(path: Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]
         raise FileNotFoundError(f"no checkpoint at {path}{_previous_hint(path)}")
     try:
         # Opened here, so that the file is closed when numpy cannot read it.
-        with path.open("rb") as f, np.load(f, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files if k != "__meta__"}
-            meta = json.loads(data["__meta__"].tobytes().decode())
+        with path.open("rb") as f:
+            if not zipfile.is_zipfile(f):  # numpy would try it as a pickle, and say so
+                raise ValueError("it is not a complete .npz (zip) file")
+            f.seek(0)
+            with np.load(f, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files if k != "__meta__"}
+                meta = json.loads(data["__meta__"].tobytes().decode())
         if not isinstance(meta, dict):
             raise ValueError("its header is not a JSON object")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:

@@ -32,6 +32,24 @@ def _methods_help() -> str:
     return "methods:\n" + "\n".join(f"  {name:10s} {m.summary}" for name, m in METHODS.items())
 
 
+# Settings that a command sets with a flag of its own, which --set may not give as well.
+TRAIN_FLAGS = {
+    "total_steps": "--total-steps", "workers": "--workers", "diagnostics_every": "--diagnostics"
+}  # fmt: skip
+COMPARE_FLAGS = {"total_steps": "--total-steps", "diagnostics_every": "--diagnostics"}
+
+
+def _positive_int(text: str) -> int:
+    """An argparse type: a whole number of 1 or more."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected 1 or more, got {value}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     from hapg.methods import METHOD_NAMES
 
@@ -75,8 +93,9 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="DIR",
         help="continue the run in DIR (or from a checkpoint file of it, such as "
-        "DIR/checkpoint-previous.npz); --total-steps sets a new budget, and the other "
-        "settings flags, if given, must equal the run's own",
+        "DIR/checkpoint-previous.npz; a file saved with model.save() goes on in --out); "
+        "--total-steps sets a new budget, and the other settings flags, if given, must "
+        "equal the run's own",
     )
     train.add_argument(
         "--set",
@@ -95,7 +114,10 @@ def _parser() -> argparse.ArgumentParser:
         "diagnostics_probes=N (20000)",
     )
     train.add_argument(
-        "--log-interval", type=int, default=10, help="print a table every N iterations (10)"
+        "--log-interval",
+        type=_positive_int,
+        default=10,
+        help="print a table every N iterations (10)",
     )
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -153,7 +175,7 @@ def _parser() -> argparse.ArgumentParser:
         help="figures and tables of a study folder",
         description="Write figure-<task>.png, figure-all.png and results.md for the runs in "
         "DIR: mean return against system probes with bootstrap bands, final return, probes "
-        "to a threshold, area under the curve and IQM (see hapg/report.py).",
+        "to a threshold, area under the curve and IQM (docs/guide/studies.md).",
     )
     plot.add_argument(
         "study_dir",
@@ -172,10 +194,13 @@ def _parser() -> argparse.ArgumentParser:
         "scores, performance profiles (e.g. reinforce)",
     )
     plot.add_argument("--title", help="the heading of results.md (default: Results: DIR's name)")
+    for command in (train, evaluate, compare, plot):
+        # An argument a command does not know is reported with that command's usage.
+        command.set_defaults(command_parser=command)
     return parser
 
 
-def _parse_settings(pairs: list[str]) -> dict[str, Any]:
+def _parse_settings(pairs: list[str], flags: dict[str, str]) -> dict[str, Any]:
     """``KEY=VALUE`` strings to RunConfig overrides, each converted to its field's type."""
     from hapg.config import RunConfig
 
@@ -185,8 +210,14 @@ def _parse_settings(pairs: list[str]) -> dict[str, Any]:
         key, sep, value = pair.partition("=")
         if not sep:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        if not key:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE, with a setting's name as KEY")
         if key in ("env", "algo", "seed"):
             raise ValueError(f"--set {key}: use --{key} instead")
+        if key in flags:  # two values for one setting: which one would win is not obvious
+            raise ValueError(f"--set {key}: use {flags[key]} instead")
+        if key in settings:
+            raise ValueError(f"--set {key}: given twice; give each setting once")
         if key not in types:
             raise ValueError(f"--set {key}: unknown setting; known: {', '.join(sorted(types))}")
         kind = str(types[key])
@@ -216,15 +247,15 @@ def _train(args: argparse.Namespace) -> int:
     from hapg.presets import make_config, task_name
 
     if args.resume is not None:
-        run_dir = args.resume if args.resume.is_dir() else args.resume.parent
+        run_dir = _resumed_run_dir(args.resume, args.out)
         algo = hapg.load(args.resume, run_dir=run_dir)
         _check_resume_flags(args, algo.config, run_dir)
         total = args.total_steps or algo.config.total_steps
     else:
-        env = args.env or DEFAULT_ENV
+        env = DEFAULT_ENV if args.env is None else args.env
         algo_name = args.algo or "hapg"
         seed = 0 if args.seed is None else args.seed
-        settings = _parse_settings(args.set)
+        settings = _parse_settings(args.set, TRAIN_FLAGS)
         if args.total_steps is not None:
             settings["total_steps"] = args.total_steps
         if args.workers is not None:
@@ -235,6 +266,8 @@ def _train(args: argparse.Namespace) -> int:
         # Named from the run's settings with its preset applied, as hapg compare names it.
         method = make_config(env, algo_name, preset=args.preset, seed=seed, **settings).method
         run_dir = args.out or Path("runs") / f"{label}-{method}-seed{seed}"
+        if run_dir.exists() and not run_dir.is_dir():
+            raise ValueError(f"--out {run_dir}: a file, not a folder; pick another --out")
         if (run_dir / CHECKPOINT_NAME).exists():
             raise ValueError(
                 f"{run_dir} already holds a run; continue it with --resume {run_dir}, "
@@ -249,13 +282,18 @@ def _train(args: argparse.Namespace) -> int:
         algo = cls(env, preset=args.preset, seed=seed, run_dir=run_dir, **settings)
         total = algo.config.total_steps
     algo.progress_bar = not args.no_progress
-    algo.log_interval = max(1, args.log_interval)
+    algo.log_interval = args.log_interval
     print(
         f"hapg: training {algo.name} on {algo.config.env}, seed {algo.config.seed}, into {run_dir}"
     )
     from hapg.compare import terminate_as_interrupt
 
     terminate_as_interrupt()  # a job scheduler's SIGTERM saves the checkpoint, as Ctrl-C does
+    if algo.num_timesteps >= total:
+        print(
+            f"hapg: the run has spent {algo.num_timesteps} probes already, its budget is "
+            f"{total}: nothing to train (a larger --total-steps goes on)"
+        )
     try:
         algo.learn(total)
     except KeyboardInterrupt:
@@ -271,11 +309,32 @@ def _train(args: argparse.Namespace) -> int:
         print(f"\nhapg: interrupted while evaluating; the run is complete in {run_dir}",
               file=sys.stderr)  # fmt: skip
         return 130
+    # A run stops at the end of the iteration that reaches its budget, so it may spend more.
+    budget = "" if algo.num_timesteps == total else f" (budget {total}; the last batch ran over)"
     print(
-        f"hapg: done after {algo.num_timesteps} system probes; deterministic return "
+        f"hapg: done after {algo.num_timesteps} system probes{budget}; deterministic return "
         f"{mean:.1f} ± {std:.1f} over 5 episodes; curve in {run_dir / 'learning_curve.png'}"
     )
     return 0
+
+
+def _resumed_run_dir(resume: Path, out: Path | None) -> Path:
+    """Where ``--resume`` goes on: the run folder given, or the one that holds the checkpoint
+    file given; a file saved outside a run folder (``model.save``) goes on in ``--out``."""
+    from hapg.checkpoint import CHECKPOINT_NAME
+
+    if resume.is_dir() or (resume.parent / "config.json").exists():
+        return resume if resume.is_dir() else resume.parent
+    if not resume.exists():
+        raise ValueError(f"--resume {resume}: no such file or run folder")
+    if out is None:
+        raise ValueError(
+            f"--resume {resume}: this file is not in a run folder (there is no config.json "
+            "beside it); give --out DIR, the folder the run goes on in"
+        )
+    if (out / CHECKPOINT_NAME).exists() or (out / "config.json").exists():
+        raise ValueError(f"--out {out}: this folder holds another run; pick another --out")
+    return out
 
 
 def _check_resume_flags(args: argparse.Namespace, config: Any, run_dir: Path) -> None:
@@ -304,7 +363,7 @@ def _check_resume_flags(args: argparse.Namespace, config: Any, run_dir: Path) ->
     if args.out is not None and args.out.resolve() != run_dir.resolve():
         refuse("--out", str(run_dir), str(args.out))
     own_settings = asdict(config)
-    settings = _parse_settings(args.set)
+    settings = _parse_settings(args.set, TRAIN_FLAGS)
     for key, value in settings.items():
         if own_settings[key] != value:
             refuse(f"--set {key}", own_settings[key], value)
@@ -341,7 +400,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from hapg.compare import JobResult, plan_study, run_study, terminate_as_interrupt
 
-    settings = _parse_settings(args.set)
+    settings = _parse_settings(args.set, COMPARE_FLAGS)
     if args.diagnostics is not None:
         settings["diagnostics_every"] = args.diagnostics
     if args.seeds < 1:
@@ -424,7 +483,14 @@ COMMANDS = {"train": _train, "evaluate": _evaluate, "compare": _compare, "plot":
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hapg`` command; returns the exit code."""
-    args = _parser().parse_args(argv)
+    args, unknown = _parser().parse_known_args(argv)
+    if unknown:
+        args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    # --env module:Id imports the module from the current folder too, as `python -m hapg`
+    # does (a console script's sys.path starts at its own folder). Last, so that a file here
+    # does not hide an installed package.
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
     from gymnasium.error import Error as GymnasiumError
 
     from hapg.algos import TrainingError

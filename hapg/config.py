@@ -8,6 +8,8 @@ from collections.abc import Mapping
 from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
+
 from hapg.methods import (
     ANCHORS,
     AXES,
@@ -65,6 +67,13 @@ def method_name(algo: str, settings: Mapping[str, Any] | None = None) -> str:
         if settings.get("self_normalize"):
             name += "-selfnorm"
     return name
+
+
+def _number(name: str, value: Any) -> float:
+    """``value`` as a float, if it is a real number (not a bool); a ValueError names ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    return float(value)
 
 
 def setting_defaults() -> dict[str, Any]:
@@ -208,8 +217,34 @@ class RunConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting that cannot be right."""
+        self._check_types()
         self.validate_axes()
         self._validate_values()
+
+    def _check_types(self) -> None:
+        """Each setting of the kind its annotation names, converted where the value means the
+        same (numpy's numbers, a whole float for an integer, a list for a tuple); a ValueError
+        names the first that is not."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "str" and not isinstance(value, str):
+                raise ValueError(f"{f.name}: expected a string, got {value!r}")
+            if f.type == "bool":
+                if not isinstance(value, (bool, np.bool_)):
+                    raise ValueError(f"{f.name}: expected True or False, got {value!r}")
+                setattr(self, f.name, bool(value))
+            if f.type == "float":
+                setattr(self, f.name, _number(f.name, value))
+            if f.type.startswith("tuple["):
+                if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
+                    raise ValueError(f"{f.name}: expected a sequence of numbers, got {value!r}")
+                values = tuple(_number(f.name, v) for v in value)
+                if f.type == "tuple[int, ...]":
+                    if not all(v.is_integer() for v in values):
+                        raise ValueError(f"{f.name}: expected whole numbers, got {value!r}")
+                    setattr(self, f.name, tuple(int(v) for v in values))
+                else:
+                    setattr(self, f.name, values)
 
     def validate_axes(self) -> None:
         """Raise ValueError if the method or an axis is not a known one (what
@@ -264,8 +299,10 @@ class RunConfig:
             raise ValueError(f"gamma: expected a discount in [0, 1], got {self.gamma}")
         for name in INTEGER_SETTINGS:
             value = getattr(self, name)
-            if isinstance(value, float) and value.is_integer():
+            if isinstance(value, (float, np.floating)) and float(value).is_integer():
                 setattr(self, name, int(value))  # 1e3 from Python or JSON is 1000
+            elif isinstance(value, np.integer):
+                setattr(self, name, int(value))
             elif isinstance(value, bool) or not isinstance(value, int):
                 raise ValueError(f"{name}: expected an integer, got {value!r}")
         if self.seed < 0:

@@ -24,6 +24,8 @@ def evaluate_policy(
 ) -> tuple[float, float]:
     """Mean and standard deviation of the undiscounted return of ``policy`` on an env built from
     ``env_source`` over ``episodes`` episodes (see :meth:`hapg.algos.Algorithm.evaluate`)."""
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)):
+        raise ValueError(f"episodes: expected a whole number of episodes, got {episodes!r}")
     if episodes < 1:
         raise ValueError(f"episodes: expected 1 or more, got {episodes}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:

@@ -56,8 +56,9 @@ class Logger:
         self.rows_written = max(0, min(keep_rows or 0, len(lines) - 1))
         if keep_rows and self.rows_written < keep_rows:
             self._write(
-                f"hapg: {path} holds {self.rows_written} rows, but the checkpoint was saved "
-                f"after {keep_rows}; the rows it lacks are lost, and the log goes on from here"
+                f"hapg: {path} holds {self.rows_written} row{'' if self.rows_written == 1 else 's'}"
+                f", but the checkpoint was saved after {keep_rows}; the rows it lacks are "
+                "lost, and the log goes on from here"
             )
         if self.rows_written:
             self._csv_keys = lines[0].rstrip("\n").split(",")

@@ -19,18 +19,24 @@ def run_metadata() -> dict[str, Any]:
 
     import hapg
 
-    commit = None
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(hapg.__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        commit = out.stdout.strip() or None if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        pass
+    # The commit of the code that runs: the checkout's own when hapg runs from one (an
+    # editable install); otherwise the one its extension was built from, since pip install .
+    # copies the code out of the checkout (into site-packages, which may itself sit inside a
+    # checkout whose HEAD has moved on since).
+    commit = hapg._core.__git_commit__ or None
+    package = Path(hapg.__file__).parent
+    if (package.parent / "pyproject.toml").exists() and (package.parent / "Cargo.toml").exists():
+        try:
+            out = subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                cwd=package.parent,
+                capture_output=True,
+                text=True,
+                timeout=5,
+            )
+            commit = out.stdout.strip() or None if out.returncode == 0 else commit
+        except (OSError, subprocess.SubprocessError):
+            pass
     return {
         "git_commit": commit,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

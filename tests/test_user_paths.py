@@ -340,3 +340,191 @@ def test_predict_on_a_discrete_env_and_bad_observations():
         model.predict(np.zeros(3))
     with pytest.raises(ValueError, match=r"observation: .*not finite"):
         model.predict(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+# -- what a new user gets wrong (from a review of the user paths) ----------------------------
+
+
+def _saved_model(path: Path) -> None:
+    model = hapg.HAPG("CartPole", verbose=0, workers=0, m0=500, m=100)
+    model.learn(700)
+    model.save(path)
+
+
+def test_a_saved_file_resumes_into_the_out_folder_and_nowhere_else(tmp_path):
+    _saved_model(tmp_path / "saved.npz")
+    result = hapg_cli("train", "--resume", "saved.npz", *QUICK[:1], cwd=tmp_path)
+    assert_one_line_error(result, "--resume saved.npz", "not in a run folder", "--out")
+    result = hapg_cli("train", "--resume", "saved.npz", "--out", "goes-on", "--total-steps",
+                      "1500", "--no-progress", cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "rows it lacks are lost" not in result.stdout + result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["goes-on", "saved.npz"]
+    _, meta = load_checkpoint(tmp_path / "goes-on")
+    assert meta["num_timesteps"] >= 1500
+    _, saved = load_checkpoint(tmp_path / "saved.npz")
+    with (tmp_path / "goes-on" / "progress.csv").open() as f:  # from where it was saved
+        assert len(list(csv.DictReader(f))) == meta["iteration"] - saved["iteration"]
+    # Another run's folder is not written into.
+    result = hapg_cli("train", "--resume", "saved.npz", "--out", "goes-on", cwd=tmp_path)
+    assert_one_line_error(result, "--out goes-on", "holds another run")
+
+
+def _rewritten(src: Path, dst: Path, drop: str = "", **header: object) -> None:
+    with np.load(src) as data:
+        arrays = {k: data[k] for k in data.files if k != drop}
+    meta = json.loads(arrays["__meta__"].tobytes().decode())
+    meta.update(header)
+    meta = {k: v for k, v in meta.items() if v is not None}
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(dst, **arrays)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "drop, header, needle",
+    [
+        ("theta", {}, "no entry 'theta'"),
+        ("algo/spread_weighted_sum", {}, "no entry 'weighted_sum' of hapg's state"),
+        ("", {"iteration": None}, "header has no 'iteration'"),
+        ("", {"sampler_calls": "zzz"}, "header's 'sampler_calls' is 'zzz'"),
+        ("", {"num_timesteps": "zzz"}, "header's 'num_timesteps' is 'zzz'"),
+        ("", {"config": "zzz"}, "header's 'config' is 'zzz'"),
+    ],
+)
+def test_a_checkpoint_that_lacks_an_entry_is_one_line_naming_it(tmp_path, drop, header, needle):
+    _saved_model(tmp_path / "saved.npz")
+    with np.load(tmp_path / "saved.npz") as data:
+        assert drop == "" or drop in data.files  # the damage is to a real entry
+    _rewritten(tmp_path / "saved.npz", tmp_path / "damaged.npz", drop, **header)
+    with pytest.raises(ValueError, match="damaged or not a hapg checkpoint"):
+        hapg.load(tmp_path / "damaged.npz")
+    assert_one_line_error(hapg_cli("evaluate", "damaged.npz", cwd=tmp_path), needle)
+
+
+def test_a_file_that_is_not_a_zip_is_not_called_pickled_data(tmp_path):
+    (tmp_path / "text.npz").write_text("hello\n")
+    result = hapg_cli("evaluate", "text.npz", cwd=tmp_path)
+    assert_one_line_error(result, "damaged or not a hapg checkpoint", "not a complete .npz")
+    assert "pickle" not in result.stderr
+
+
+class NoLimitEnv(gym.Env):
+    """An env with no spec and no TimeLimit: nothing says how long an episode may be."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2), {}
+
+    def step(self, action):
+        return np.zeros(2), 0.0, False, False, {}
+
+
+def test_an_env_instance_without_a_time_limit_asks_for_a_horizon():
+    with pytest.raises(ValueError, match="horizon: the env 'NoLimitEnv' has no time limit"):
+        hapg.REINFORCE(NoLimitEnv(), verbose=0, workers=0)
+    model = hapg.REINFORCE(NoLimitEnv(), verbose=0, workers=0, horizon=5, batch_size=10)
+    assert model.learn(10).config.horizon == 5
+
+
+def test_a_module_id_is_imported_from_the_current_folder(tmp_path):
+    source = (TESTS / "envs_for_tests.py").read_text().replace("envs_for_tests:", "my_envs:")
+    (tmp_path / "my_envs.py").write_text(source)
+    env_id = f"my_envs:{REGISTERED_ID}"
+    result = hapg_cli("train", "--env", env_id, "--algo", "reinforce", "--total-steps", "40",
+                      "--set", "batch_size=20", *QUICK[:3], "--out", "run", cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert hapg_cli("evaluate", "run", "--episodes", "1", cwd=tmp_path).returncode == 0
+
+
+@pytest.mark.parametrize(
+    "settings, error, needle",
+    [
+        ({"lr": "0.1"}, ValueError, "lr: expected a number, got '0.1'"),
+        ({"gamma": "0.9"}, ValueError, "gamma: expected a number"),
+        ({"hidden_sizes": 8}, ValueError, "hidden_sizes: expected a sequence of numbers"),
+        ({"hidden_sizes": (8.5,)}, ValueError, "hidden_sizes: expected whole numbers"),
+        ({"center_adv": "no"}, ValueError, "center_adv: expected True or False"),
+        ({"m": "100"}, ValueError, "m: expected an integer"),
+    ],
+)
+def test_a_setting_of_the_wrong_kind_is_named(settings, error, needle):
+    with pytest.raises(error, match=needle):
+        hapg.HAPG("CartPole", verbose=0, workers=0, **settings)
+
+
+def test_numpy_numbers_and_lists_are_settings_of_their_kind():
+    model = hapg.ISMBPG("CartPole", verbose=0, workers=0, m=np.int64(100),
+                        mbpg_k=np.float32(0.5), hidden_sizes=[8, np.int64(4)],
+                        weight_clip=[0, 2])  # fmt: skip
+    config = model.config
+    assert (config.m, config.mbpg_k, config.hidden_sizes, config.weight_clip) == (
+        100, 0.5, (8, 4), (0.0, 2.0)
+    )  # fmt: skip
+    assert type(config.m) is int and type(config.mbpg_k) is float
+    with pytest.raises(ValueError, match="weight_clip: expected a sequence of numbers"):
+        hapg.ISMBPG("CartPole", verbose=0, workers=0, weight_clip=5)
+    with pytest.raises(ValueError, match="env: expected a string"):
+        hapg.HAPG.from_config(hapg.RunConfig(env=1, algo="hapg"))  # type: ignore[arg-type]
+
+
+def test_learn_evaluate_and_paths_name_a_bad_argument(tmp_path):
+    model = hapg.REINFORCE("CartPole", verbose=0, workers=0, batch_size=100)
+    for bad, error in (("10000", TypeError), (True, TypeError), ([600], TypeError),
+                       (2.5, ValueError), (float("nan"), ValueError)):  # fmt: skip
+        with pytest.raises(error, match="total_steps: expected"):
+            model.learn(bad)
+    with pytest.raises(TypeError, match="callback: expected a function"):
+        model.learn(200, callback=5)  # type: ignore[arg-type]
+    assert model.num_timesteps == 0  # refused before any iteration ran
+    assert model.learn(2e2).num_timesteps >= 200  # a whole float is a budget
+    with pytest.raises(ValueError, match="episodes: expected a whole number"):
+        model.evaluate(episodes=2.5)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="run_dir: expected a path"):
+        hapg.REINFORCE("CartPole", verbose=0, run_dir=123)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="path: expected a path"):
+        model.save(123)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="is a folder"):
+        model.save(tmp_path)
+    with pytest.raises(TypeError, match="path: expected a path"):
+        hapg.load(123)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="threads: expected a count from 1"):
+        hapg.set_num_threads(-1)
+    with pytest.raises(TypeError, match="threads: expected a whole number"):
+        hapg.set_num_threads(2.0)  # type: ignore[arg-type]
+
+
+def test_cli_flags_that_would_be_clamped_or_overridden_are_refused(tmp_path):
+    for args, needle in (
+        (["--set", "lr=0.1", "--set", "lr=0.2"], "--set lr: given twice"),
+        (["--set", "total_steps=7000"], "--set total_steps: use --total-steps instead"),
+        (["--set", "workers=1"], "--set workers: use --workers instead"),
+        (["--set", "=3"], "with a setting's name as KEY"),
+    ):
+        assert_one_line_error(hapg_cli("train", *args, cwd=tmp_path), needle)
+    result = hapg_cli("train", "--log-interval", "0", cwd=tmp_path)
+    assert result.returncode == 2 and "--log-interval: expected 1 or more" in result.stderr
+    result = hapg_cli("train", "extra", cwd=tmp_path)
+    assert result.returncode == 2 and "usage: hapg train" in result.stderr
+    assert "unrecognized arguments: extra" in result.stderr
+    (tmp_path / "a-file").write_text("")
+    assert_one_line_error(
+        hapg_cli("train", "--out", "a-file", cwd=tmp_path), "a file, not a folder"
+    )
+    assert not any(p.is_dir() for p in tmp_path.iterdir())  # nothing trained
+
+
+def test_a_run_records_the_commit_its_code_was_built_from():
+    import subprocess
+
+    from hapg import _core
+    from hapg.metadata import run_metadata
+
+    checkout = subprocess.run(["git", "rev-parse", "HEAD"], cwd=TESTS, capture_output=True,
+                              text=True)  # fmt: skip
+    if checkout.returncode != 0:
+        pytest.skip("the tests do not sit in a git checkout")
+    assert len(_core.__git_commit__) == 40  # built from the checkout the tests are in
+    assert run_metadata()["git_commit"] in (_core.__git_commit__, checkout.stdout.strip())

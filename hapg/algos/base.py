@@ -39,6 +39,7 @@ from hapg.policies import CategoricalMLPPolicy, GaussianMLPPolicy, Policy
 from hapg.presets import make_config, task_name
 from hapg.returns import center_and_scale, discounted_returns
 from hapg.sampling import (
+    EnvError,
     EnvSource,
     NonFiniteObservation,
     Sampler,
@@ -136,7 +137,13 @@ class Algorithm:
             )
         workers = settings.get("workers", RunConfig.workers)
         name, source, time_limit = env_source(env, workers)
-        if time_limit is not None and "horizon" not in settings and task_name(name) is None:
+        if "horizon" not in settings and task_name(name) is None and not isinstance(env, str):
+            if time_limit is None:
+                raise EnvError(
+                    f"horizon: the env {name!r} has no time limit of its own (no TimeLimit "
+                    "wrapper, no spec.max_episode_steps); pass horizon=, the most steps an "
+                    "episode may take"
+                )
             settings["horizon"] = time_limit  # an instance's or a factory's own limit
         config = make_config(name, self.name, preset=preset, seed=seed, **settings)
         # An id is made from config.env, where a task name ("CartPole") is resolved to its id.
@@ -167,7 +174,7 @@ class Algorithm:
         self.config = config
         # What envs are built from: the config's id, or the factory or instance given.
         self.env_source: EnvSource = config.env if env is None else env
-        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.run_dir = None if run_dir is None else _path_arg("run_dir", run_dir)
         self.verbose = verbose
         self.progress_bar = progress_bar
         self.log_interval = 1  # iterations between printed tables (progress.csv gets every one)
@@ -351,9 +358,18 @@ class Algorithm:
             if total_steps is not None and total_steps != total_timesteps:
                 raise ValueError("total_steps and total_timesteps: give one budget, not two")
             total_steps = total_timesteps
-        total = self.config.total_steps if total_steps is None else int(total_steps)
+        if total_steps is None:
+            total = self.config.total_steps
+        elif isinstance(total_steps, bool) or not isinstance(total_steps, (int, float, np.number)):
+            raise TypeError(f"total_steps: expected a number of probes, got {total_steps!r}")
+        elif not float(total_steps).is_integer():  # 1e6 is a budget; 2.5 and NaN are not
+            raise ValueError(f"total_steps: expected a whole number of probes, got {total_steps}")
+        else:
+            total = int(total_steps)
         if total < 1:
             raise ValueError(f"total_steps: expected a positive number of probes, got {total}")
+        if callback is not None and not callable(callback):
+            raise TypeError(f"callback: expected a function of the algorithm, got {callback!r}")
         # numpy's BLAS on one thread while training. OpenBLAS splits a dot product of over
         # 10,000 entries (a norm of θ on the Humanoid nets) between threads, which changes
         # its last bits with the machine's core count, and its idle threads then spin on the
@@ -569,7 +585,13 @@ class Algorithm:
 
     def save(self, path: str | Path) -> None:
         """Write everything needed to go on, atomically, to ``path`` (an .npz file)."""
-        self._save(Path(path), keep_previous=False)
+        path = _path_arg("path", path)
+        if path.is_dir():
+            raise ValueError(f"path: {path} is a folder; give the name of the .npz file to write")
+        try:
+            self._save(path, keep_previous=False)
+        except OSError as e:  # named for the file asked for, not for its temporary name
+            raise type(e)(e.errno, e.strerror, str(path)) from None
 
     def _save_run_checkpoint(self) -> None:
         """The run folder's checkpoint, keeping the one it replaces beside it when that one is
@@ -626,19 +648,22 @@ class Algorithm:
         run_dir: Path | None,
         env: EnvSource | None = None,
     ) -> Algorithm:
+        config, counters, elapsed_seconds, csv_rows = _read_header(meta)
+        if "theta" not in arrays:
+            raise CheckpointContentError("it has no entry 'theta'")
         algo = cls.__new__(cls)
-        config = RunConfig.from_dict(meta["config"])
         algo._setup(config, run_dir, verbose=1, progress_bar=False, env=env)
         prefixed = {
             p: {k[len(p) + 1 :]: v for k, v in arrays.items() if k.startswith(p + "/")}
             for p in ("baseline", "algo")
         }
-        calls = {int(k): int(v) for k, v in meta["sampler_calls"].items()}
-        counters = (int(meta["num_timesteps"]), int(meta["iteration"]), calls)
-        algo._set_state({"theta": arrays["theta"], **prefixed, "counters": counters})
-        algo.elapsed_seconds = float(meta["elapsed_seconds"])
-        algo._csv_rows = int(meta["csv_rows"])
-        algo._saved_iteration = int(meta["iteration"])  # the next save keeps an earlier one
+        try:
+            algo._set_state({"theta": arrays["theta"], **prefixed, "counters": counters})
+        except KeyError as e:  # an entry of the method's own state
+            raise CheckpointContentError(f"it has no entry {e} of {cls.name}'s state") from None
+        algo.elapsed_seconds = elapsed_seconds
+        algo._csv_rows = csv_rows
+        algo._saved_iteration = counters[1]  # the next save keeps an earlier one
         return algo
 
     # -- evaluation ---------------------------------------------------------------------
@@ -761,6 +786,46 @@ def _signals_deferred(deliver: bool = True) -> Iterator[None]:
             signal.raise_signal(stop)  # the default action: for SIGTERM, the end
 
 
+def _article(noun: str) -> str:
+    """ "a factory", "an instance"."""
+    return f"{'an' if noun[:1] in 'aeiou' else 'a'} {noun}"
+
+
+def _path_arg(name: str, value: Any) -> Path:
+    """``value`` as a Path; a TypeError names the argument if it is not a path."""
+    if not isinstance(value, (str, Path)) and not hasattr(value, "__fspath__"):
+        raise TypeError(f"{name}: expected a path (str or pathlib.Path), got {value!r}")
+    return Path(value)
+
+
+class CheckpointContentError(ValueError):
+    """A checkpoint file that numpy reads but that lacks what a hapg checkpoint holds."""
+
+
+def _read_header(
+    meta: dict[str, Any],
+) -> tuple[RunConfig, tuple[int, int, dict[int, int]], float, int]:
+    """The settings, counters, elapsed time and CSV row count of a checkpoint's header; a
+    CheckpointContentError names the first entry that is missing or of the wrong kind."""
+
+    def entry(key: str, convert: Callable[[Any], Any]) -> Any:
+        if key not in meta:
+            raise CheckpointContentError(f"its header has no {key!r}")
+        try:
+            return convert(meta[key])
+        except (TypeError, ValueError, AttributeError):
+            raise CheckpointContentError(
+                f"its header's {key!r} is {meta[key]!r}, not what a checkpoint holds"
+            ) from None
+
+    if not isinstance(meta.get("config", {}), dict):
+        raise CheckpointContentError(f"its header's 'config' is {meta['config']!r}, not settings")
+    config = entry("config", RunConfig.from_dict)
+    calls = entry("sampler_calls", lambda c: {int(k): int(v) for k, v in c.items()})
+    counters = (entry("num_timesteps", int), entry("iteration", int), calls)
+    return config, counters, entry("elapsed_seconds", float), entry("csv_rows", int)
+
+
 def load(path: str | Path, *, run_dir: str | Path | None = None, env: Any = None) -> Algorithm:
     """Load a saved algorithm: a checkpoint file, or a run folder (whose run it then continues).
 
@@ -769,7 +834,7 @@ def load(path: str | Path, *, run_dir: str | Path | None = None, env: Any = None
     """
     from hapg.algos import ALGORITHMS
 
-    path = Path(path)
+    path = _path_arg("path", path)
     if run_dir is None and path.is_dir():
         run_dir = path
     if run_dir is not None:
@@ -783,10 +848,22 @@ def load(path: str | Path, *, run_dir: str | Path | None = None, env: Any = None
         source = env_source(env, int(meta["config"].get("workers", RunConfig.workers)))[1]
     elif meta.get("env_made_by", "id") != "id":
         raise ValueError(
-            f"{path}: this run's env was made from a {meta['env_made_by']}, not from its id "
+            f"{path}: this run's env was made from {_article(meta['env_made_by'])}, not from its id "
             f"{meta['config']['env']!r}; pass it again: hapg.load(path, env=...)"
         )
-    algo = cls._from_checkpoint(arrays, meta, None if run_dir is None else Path(run_dir), source)
+    # A folder that holds no run yet: the saved state goes on there as a run of its own, with
+    # a progress.csv that starts at its next iteration.
+    new_folder = run_dir is not None and not any(
+        (Path(run_dir) / name).exists() for name in ("config.json", "progress.csv", CHECKPOINT_NAME)
+    )
+    try:
+        algo = cls._from_checkpoint(
+            arrays, meta, None if run_dir is None else Path(run_dir), source
+        )
+    except CheckpointContentError as e:
+        raise ValueError(f"{path}: damaged or not a hapg checkpoint ({e})") from None
     if run_dir is not None and path.is_file() and path.name != CHECKPOINT_NAME:
         algo._saved_iteration = None  # checkpoint.npz is not the file this state came from
+    if new_folder:
+        algo._csv_rows = 0
     return algo

@@ -1160,14 +1160,22 @@ impl CategoricalMLP {
 
 /// Sets the number of threads that batched calls use (results do not depend on it).
 #[pyfunction]
-fn set_num_threads(threads: usize) -> PyResult<()> {
+fn set_num_threads(threads: &Bound<'_, PyAny>) -> PyResult<()> {
     let max = crate::parallel::MAX_THREADS;
-    if !(1..=max).contains(&threads) {
+    // Taken as any integer, so that a negative or huge count gets this message rather than
+    // PyO3's overflow error.
+    let count = threads.extract::<i128>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "threads: expected a whole number, got a {}",
+            type_name(threads)
+        ))
+    })?;
+    if !(1..=max as i128).contains(&count) {
         return Err(PyValueError::new_err(format!(
-            "threads: expected a count from 1 to {max}, got {threads}"
+            "threads: expected a count from 1 to {max}, got {count}"
         )));
     }
-    crate::parallel::set_num_threads(threads);
+    crate::parallel::set_num_threads(count as usize);
     Ok(())
 }
 
@@ -1291,6 +1299,7 @@ fn masked_crc32c(data: &[u8]) -> u32 {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("__git_commit__", env!("HAPG_GIT_COMMIT"))?;
     m.add("CHUNK", crate::parallel::CHUNK)?;
     m.add_class::<GaussianMLP>()?;
     m.add_class::<CategoricalMLP>()?;
