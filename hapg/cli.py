@@ -383,7 +383,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco is imported
     import hapg
 
-    algo = hapg.load(args.run_dir)
+    from hapg.checkpoint import CHECKPOINT_NAME
+
+    # The checkpoint alone: it holds the settings, so a damaged config.json beside it (the
+    # run's record, which resuming needs) does not stop an evaluation.
+    is_dir = args.run_dir.is_dir()
+    algo = hapg.load(args.run_dir / CHECKPOINT_NAME if is_dir else args.run_dir)
     folder = None
     if args.video:
         base = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent

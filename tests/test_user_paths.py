@@ -219,6 +219,9 @@ def test_a_damaged_config_json_is_one_line_naming_it(tmp_path):
         hapg.load(tmp_path / "run")
     result = hapg_cli("train", "--resume", "run", cwd=tmp_path)
     assert_one_line_error(result, "config.json: not a readable run record")
+    # Evaluating needs only the checkpoint, which holds the settings.
+    evaluated = hapg_cli("evaluate", "run", "--episodes", "1", cwd=tmp_path)
+    assert evaluated.returncode == 0, evaluated.stderr
     study = hapg_cli("compare", "--envs", "CartPole", "--algos", "hapg", "--seeds", "1",
                      "--out", "study", "--set", "m0=500", cwd=tmp_path)  # fmt: skip
     assert study.returncode == 0, study.stderr
