@@ -382,7 +382,6 @@ def _check_resume_flags(args: argparse.Namespace, config: Any, run_dir: Path) ->
 def _evaluate(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco is imported
     import hapg
-
     from hapg.checkpoint import CHECKPOINT_NAME
 
     # The checkpoint alone: it holds the settings, so a damaged config.json beside it (the
