@@ -26,6 +26,8 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
+from hapg import _core
+
 Actions = NDArray[np.float64] | NDArray[np.int64]  # Gaussian or categorical
 
 
@@ -66,17 +68,22 @@ class Batch:
     # The two index arrays below are computed once per batch (an iteration reads step_index
     # for Ψ, the baseline's prediction and its fit) and are read-only, as the batch is.
 
+    # Each in as few calls as can make it: the first reads of an iteration come just after
+    # the env's steps have filled the caches, where every numpy call costs about 10 µs (the
+    # numpy form of step_index, five calls, took 66 µs there against 7 µs warm).
+
     @cached_property
     def starts(self) -> NDArray[np.int64]:
         """Row index where each trajectory starts, shape (n,)."""
-        starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+        lengths = self.lengths.astype(np.int64, copy=False)
+        starts = np.cumsum(lengths) - lengths
         starts.flags.writeable = False
         return starts
 
     @cached_property
     def step_index(self) -> NDArray[np.int64]:
         """The 0-based step h of every row within its trajectory, shape (N,)."""
-        index = np.arange(self.n_steps, dtype=np.int64) - np.repeat(self.starts, self.lengths)
+        index = _core.step_index(np.ascontiguousarray(self.lengths, dtype=np.int64))
         index.flags.writeable = False
         return index
 

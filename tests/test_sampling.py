@@ -14,6 +14,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from envs_for_tests import HeldShortOrLongEnv, RecordingEnv, ShortOrLongEnv
+from hypothesis import given
+from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 import hapg
@@ -607,3 +609,23 @@ def test_a_refused_or_closed_sampler_says_so():
     sampler.close()
     with pytest.raises(WorkerError, match="the sampler is closed: close\\(\\) was called"):
         sampler.sample(10, policy.get_params())
+
+
+@given(st.lists(st.integers(0, 40), max_size=12))
+def test_step_index_and_starts_count_each_trajectory_from_zero(lengths):
+    # The definitions the core's one call replaces (numpy's: five calls, slow on cold caches).
+    n = sum(lengths)
+    batch = Batch(obs=np.zeros((n, 1)), actions=np.zeros((n, 1)), rewards=np.zeros(n),
+                  lengths=np.array(lengths, dtype=np.int64),
+                  terminated=np.zeros(len(lengths), dtype=bool))  # fmt: skip
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)[: len(lengths)]
+    np.testing.assert_array_equal(batch.starts, starts)
+    expected = np.arange(n, dtype=np.int64) - np.repeat(starts, lengths)
+    assert batch.step_index.dtype == np.int64
+    np.testing.assert_array_equal(batch.step_index, expected)
+    assert not batch.step_index.flags.writeable
+
+
+def test_step_index_names_a_negative_length():
+    with pytest.raises(ValueError, match="lengths: entry 1 is -2"):
+        _core.step_index(np.array([3, -2], dtype=np.int64))

@@ -842,6 +842,27 @@ pub(crate) fn trajectory_starts(lengths: &[i64]) -> Vec<usize> {
     starts
 }
 
+/// The step `h` of every row within its trajectory, for trajectories of `lengths` laid end to
+/// end: `[0, 1, …, l₀ − 1, 0, 1, …]`. A length of 0 adds no rows; a negative one is an error.
+pub fn step_index(lengths: &[i64]) -> Result<Vec<i64>> {
+    if let Some(i) = lengths.iter().position(|&l| l < 0) {
+        return Err(Error::Lengths(format!(
+            "entry {i} is {}, a trajectory cannot have fewer than 0 steps",
+            lengths[i]
+        )));
+    }
+    let total: i128 = lengths.iter().map(|&l| l as i128).sum();
+    let total = usize::try_from(total)
+        .ok()
+        .filter(|&n| n <= isize::MAX as usize / 8)
+        .ok_or_else(|| Error::Lengths(format!("they add up to {total} rows, too many")))?;
+    let mut index = Vec::with_capacity(total);
+    for &len in lengths {
+        index.extend(0..len);
+    }
+    Ok(index)
+}
+
 /// Checks that every trajectory length is positive and that they add up to `n`.
 pub fn check_lengths(lengths: &[i64], n: usize) -> Result<()> {
     if let Some(i) = lengths.iter().position(|&l| l <= 0) {
@@ -912,6 +933,16 @@ pub fn check_continuous_actions(
 mod tests {
     use super::*;
     use crate::test_values::values;
+
+    #[test]
+    fn step_index_counts_within_each_trajectory() {
+        assert_eq!(step_index(&[3, 1, 2]).unwrap(), [0, 1, 2, 0, 0, 1]);
+        assert_eq!(step_index(&[2, 0, 1]).unwrap(), [0, 1, 0]); // an empty one adds no rows
+        assert!(step_index(&[]).unwrap().is_empty());
+        let err = step_index(&[2, -1]).unwrap_err().to_string();
+        assert!(err.contains("entry 1 is -1"), "{err}");
+        assert!(step_index(&[i64::MAX, i64::MAX]).is_err()); // no allocation of 2^64 rows
+    }
 
     fn bits(x: &[f64]) -> Vec<u64> {
         x.iter().map(|v| v.to_bits()).collect()

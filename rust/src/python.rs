@@ -1289,6 +1289,17 @@ fn reward_to_go<'py>(
     })
 }
 
+/// The step `h` of every row within its trajectory, for trajectories of `lengths` laid end to
+/// end, shape (N,): `Batch.step_index`, in one call.
+#[pyfunction]
+fn step_index<'py>(
+    py: Python<'py>,
+    lengths: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let lengths = lengths_arg(lengths)?;
+    Ok(crate::batch::step_index(&lengths)?.into_pyarray(py))
+}
+
 /// The masked CRC-32C of `data`, as a TFRecord (TensorBoard's event file) stores it.
 #[pyfunction]
 fn masked_crc32c(data: &[u8]) -> u32 {
@@ -1315,6 +1326,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(linear_baseline_fit, m)?)?;
     m.add_function(wrap_pyfunction!(linear_baseline_predict, m)?)?;
     m.add_function(wrap_pyfunction!(reward_to_go, m)?)?;
+    m.add_function(wrap_pyfunction!(step_index, m)?)?;
     m.add_function(wrap_pyfunction!(masked_crc32c, m)?)?;
     Ok(())
 }
