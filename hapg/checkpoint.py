@@ -70,6 +70,15 @@ def _keep_as_previous(path: Path) -> None:
         raise
 
 
+#: What a run folder holds from its first iteration on (config.json from its start).
+RUN_FILES = ("config.json", "progress.csv", CHECKPOINT_NAME)
+
+
+def holds_run(folder: Path) -> bool:
+    """Whether ``folder`` holds a run, or what is left of one."""
+    return any((folder / name).exists() for name in RUN_FILES)
+
+
 def load_checkpoint(path: Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """Read what :func:`save_checkpoint` wrote: ``(arrays, meta)``."""
     if path.is_dir():

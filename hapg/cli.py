@@ -32,11 +32,22 @@ def _methods_help() -> str:
     return "methods:\n" + "\n".join(f"  {name:10s} {m.summary}" for name, m in METHODS.items())
 
 
-# Settings that a command sets with a flag of its own, which --set may not give as well.
-TRAIN_FLAGS = {
-    "total_steps": "--total-steps", "workers": "--workers", "diagnostics_every": "--diagnostics"
-}  # fmt: skip
-COMPARE_FLAGS = {"total_steps": "--total-steps", "diagnostics_every": "--diagnostics"}
+# Settings that a command sets with a flag of its own: --set may not give one of them as well
+# as its flag (which of the two would win is not obvious).
+FLAG_SETTINGS = {
+    "total_steps": ("--total-steps", "total_steps"),
+    "workers": ("--workers", "workers"),
+    "diagnostics_every": ("--diagnostics", "diagnostics"),
+}
+
+
+def _given_flags(args: argparse.Namespace) -> dict[str, str]:
+    """The settings whose own flag was given on this command line, with the flag's name."""
+    return {
+        key: flag
+        for key, (flag, attr) in FLAG_SETTINGS.items()
+        if getattr(args, attr, None) is not None
+    }
 
 
 def _positive_int(text: str) -> int:
@@ -214,8 +225,8 @@ def _parse_settings(pairs: list[str], flags: dict[str, str]) -> dict[str, Any]:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE, with a setting's name as KEY")
         if key in ("env", "algo", "seed"):
             raise ValueError(f"--set {key}: use --{key} instead")
-        if key in flags:  # two values for one setting: which one would win is not obvious
-            raise ValueError(f"--set {key}: use {flags[key]} instead")
+        if key in flags:
+            raise ValueError(f"--set {key}: given with {flags[key]} too; give one of the two")
         if key in settings:
             raise ValueError(f"--set {key}: given twice; give each setting once")
         if key not in types:
@@ -255,7 +266,7 @@ def _train(args: argparse.Namespace) -> int:
         env = DEFAULT_ENV if args.env is None else args.env
         algo_name = args.algo or "hapg"
         seed = 0 if args.seed is None else args.seed
-        settings = _parse_settings(args.set, TRAIN_FLAGS)
+        settings = _parse_settings(args.set, _given_flags(args))
         if args.total_steps is not None:
             settings["total_steps"] = args.total_steps
         if args.workers is not None:
@@ -321,19 +332,27 @@ def _train(args: argparse.Namespace) -> int:
 def _resumed_run_dir(resume: Path, out: Path | None) -> Path:
     """Where ``--resume`` goes on: the run folder given, or the one that holds the checkpoint
     file given; a file saved outside a run folder (``model.save``) goes on in ``--out``."""
-    from hapg.checkpoint import CHECKPOINT_NAME
+    from hapg.checkpoint import CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME, holds_run
 
-    if resume.is_dir() or (resume.parent / "config.json").exists():
-        return resume if resume.is_dir() else resume.parent
+    if resume.is_dir():
+        return resume
     if not resume.exists():
         raise ValueError(f"--resume {resume}: no such file or run folder")
+    folder = resume.parent
+    if resume.name in (CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME) or holds_run(folder):
+        return folder  # a checkpoint of the run in that folder
     if out is None:
         raise ValueError(
-            f"--resume {resume}: this file is not in a run folder (there is no config.json "
-            "beside it); give --out DIR, the folder the run goes on in"
+            f"--resume {resume}: this file is not in a run folder; give --out DIR, the "
+            "folder the run goes on in"
         )
-    if (out / CHECKPOINT_NAME).exists() or (out / "config.json").exists():
-        raise ValueError(f"--out {out}: this folder holds another run; pick another --out")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: a file, not a folder; pick another --out")
+    if holds_run(out):
+        raise ValueError(
+            f"--out {out}: this folder holds a run already; continue that one with "
+            f"--resume {out}, or pick another --out"
+        )
     return out
 
 
@@ -363,7 +382,7 @@ def _check_resume_flags(args: argparse.Namespace, config: Any, run_dir: Path) ->
     if args.out is not None and args.out.resolve() != run_dir.resolve():
         refuse("--out", str(run_dir), str(args.out))
     own_settings = asdict(config)
-    settings = _parse_settings(args.set, TRAIN_FLAGS)
+    settings = _parse_settings(args.set, _given_flags(args))
     for key, value in settings.items():
         if own_settings[key] != value:
             refuse(f"--set {key}", own_settings[key], value)
@@ -404,7 +423,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from hapg.compare import JobResult, plan_study, run_study, terminate_as_interrupt
 
-    settings = _parse_settings(args.set, COMPARE_FLAGS)
+    settings = _parse_settings(args.set, _given_flags(args))
     if args.diagnostics is not None:
         settings["diagnostics_every"] = args.diagnostics
     if args.seeds < 1:

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
-from hapg.config import RunConfig, setting_defaults
+from hapg.config import CHECKPOINT_SETTINGS, RunConfig, setting_defaults
 from hapg.presets import make_config, settings_for, task_name
 from hapg.sampling import (
     UNGUARDED_EXIT,
@@ -154,7 +154,8 @@ def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
         existing = json.loads(path.read_text())["config"]
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path}: cannot read the run's settings ({e})") from None
-    ignore = {"total_steps"}  # a longer budget continues the same run
+    # A longer budget continues the same run; when it saves checkpoints does not change it.
+    ignore = {"total_steps", *CHECKPOINT_SETTINGS}
     # A setting added to hapg after the run was made has its default value there, and a run
     # made before the methods shared the axes has its method's own (RunConfig.from_dict).
     defaults = setting_defaults()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Any
@@ -71,14 +72,22 @@ def method_name(algo: str, settings: Mapping[str, Any] | None = None) -> str:
 
 def _number(name: str, value: Any) -> float:
     """``value`` as a float, if it is a real number (not a bool); a ValueError names ``name``."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
-        raise ValueError(f"{name}: expected a number, got {value!r}")
-    return float(value)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name}: expected a real number, got {value!r}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise ValueError(f"{name}: {value} is too large for a float") from None
+
+
+#: Settings that say when a run saves checkpoints, which does not change its numbers: studies
+#: and summaries do not count them when they ask whether two runs are the same one.
+CHECKPOINT_SETTINGS = ("checkpoint_every", "checkpoint_min_seconds")
 
 
 def setting_defaults() -> dict[str, Any]:
-    """Each RunConfig setting's default, as JSON gives it back (lists for tuples): what a run
-    recorded before the setting existed ran with."""
+    """Each RunConfig setting's default, as JSON gives it back (lists for tuples): how a run
+    recorded before a setting existed compares with one recorded after."""
     return json.loads(
         json.dumps({f.name: f.default for f in fields(RunConfig) if f.default is not MISSING})
     )
@@ -236,6 +245,8 @@ class RunConfig:
             if f.type == "float":
                 setattr(self, f.name, _number(f.name, value))
             if f.type.startswith("tuple["):
+                if isinstance(value, np.ndarray) and value.ndim == 1:
+                    value = value.tolist()
                 if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
                     raise ValueError(f"{f.name}: expected a sequence of numbers, got {value!r}")
                 values = tuple(_number(f.name, v) for v in value)

@@ -117,7 +117,7 @@ def env_source(env: Any, workers: int) -> tuple[str, EnvSource, int | None]:
                 "env: an env instance can only be sampled in this process (workers=0); pass "
                 "workers=0, or an env id or a factory so that each worker builds its own"
             )
-        return _env_name(env, type(env).__name__), _TheEnv(env), _time_limit(env)
+        return _env_name(env, type(env.unwrapped).__name__), _TheEnv(env), _time_limit(env)
     if callable(env):
         if workers != 0:
             try:
@@ -148,7 +148,17 @@ def _env_name(env: gym.Env, fallback: str) -> str:
 
 
 def _time_limit(env: gym.Env) -> int | None:
-    return env.spec.max_episode_steps if env.spec is not None else None
+    """The env's own episode limit: its spec's, or a TimeLimit wrapper's (which a hand-built
+    ``TimeLimit(MyEnv(), 50)`` has without a spec)."""
+    if env.spec is not None and env.spec.max_episode_steps is not None:
+        return env.spec.max_episode_steps
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        limit = getattr(layer, "_max_episode_steps", None)  # TimeLimit's own attribute
+        if isinstance(layer, gym.wrappers.TimeLimit) and isinstance(limit, int):
+            return limit
+        layer = layer.env
+    return None
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,8 @@ import pytest
 from hapg.checkpoint import load_checkpoint
 
 QUICK = ["--no-progress", "--workers", "0", "--set", "m0=500", "--set", "m=100"]
+# Checkpoints as often as checkpoint_every says, for tests that wait for the first one.
+EVERY_CHECKPOINT = ["--set", "checkpoint_min_seconds=0"]
 
 
 # The installed console script, as a user runs it. (``python -m hapg`` from the checkout's root
@@ -211,7 +213,8 @@ def test_a_ctrl_c_with_an_idle_pool_worker_keeps_the_running_jobs_checkpoint(tmp
     worker before it saved. Now the idle one ignores it and the busy one saves."""
     study = tmp_path / "study"
     args = [HAPG, "compare", "--envs", "CartPole", "--algos", "hapg", "--seeds", "2",
-            "--total-steps", "100000000", "--out", str(study), "--jobs", "2"]  # fmt: skip
+            "--total-steps", "100000000", "--out", str(study),
+            *EVERY_CHECKPOINT, "--jobs", "2"]  # fmt: skip
     stopped = study / "CartPole-hapg-seed1" / "stopped.json"
     stopped.parent.mkdir(parents=True)
     stopped.write_text(json.dumps({"error": "made up for the test", "num_timesteps": 1}))
@@ -266,7 +269,8 @@ def test_a_killed_compare_stops_its_jobs_and_keeps_their_checkpoints(tmp_path):
     interrupt."""
     study = tmp_path / "study"
     args = [HAPG, "compare", "--envs", "CartPole", "--algos", "hapg", "--seeds", "4",
-            "--total-steps", "100000000", "--out", str(study), "--jobs", "2"]  # fmt: skip
+            "--total-steps", "100000000", "--out", str(study),
+            *EVERY_CHECKPOINT, "--jobs", "2"]  # fmt: skip
     proc = subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint
     )
@@ -284,7 +288,8 @@ def test_a_killed_compare_on_ray_stops_its_jobs_and_keeps_their_checkpoints(tmp_
     pytest.importorskip("ray", reason="the Ray backend needs the 'ray' extra")
     study = tmp_path / "study"
     args = [HAPG, "compare", "--envs", "CartPole", "--algos", "hapg", "--seeds", "4",
-            "--total-steps", "100000000", "--out", str(study), "--backend", "ray",
+            "--total-steps", "100000000", "--out", str(study),
+            *EVERY_CHECKPOINT, "--backend", "ray",
             "--jobs", "2"]  # fmt: skip
     proc = subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,

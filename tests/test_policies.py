@@ -11,9 +11,11 @@ Tolerances and where they come from:
   differ by rounding alone, which for d ≤ 200 parameters is at most about d·ε ≈ 4e-14
   relative to the norms involved; the tests allow 1e-11 relative to those norms.
 - composition (``hapg_terms`` against separate calls): both sides are sums of the same row
-  terms, grouped differently, so they differ by the rounding of summing n rows, at most about
-  (n + 100)·ε times the rows' absolute sum per coordinate (``composition_tolerances``), on
-  each side.
+  terms, grouped differently, so they differ by the rounding of summing n rows and of each
+  row's own passes, at most about (n + 100)·ε times the sizes of the terms per coordinate
+  (``composition_tolerances``, with ``reference.gradient_magnitude``), on each side. (Taken
+  at |∇ℓ| instead of the terms' sizes, a row whose back-propagated terms cancel broke that
+  bound: a categorical 4-6-6-3 net's row differed by 395·ε of its own size.)
 """
 
 from __future__ import annotations
@@ -155,24 +157,29 @@ def composition_tolerances(policy, obs, actions, weights, lengths, v):
     Each is a sum over rows, computed by hapg_terms and by the separate calls in two
     groupings: a recursive sum of n terms errs by at most (n − 1)·ε·Σ|terms| (Higham, Accuracy
     and Stability of Numerical Algorithms, §4.2), and each row's own value, a few dozen
-    operations through at most 3 layers of width 6, carries at most about 100·ε of its size.
-    So each side is within (n + 100)·ε·S of the exact sum, with S the rows' absolute sum:
-    S_g = Σ_i |w_i ∇ℓ_i| and S_Δ = Σ_i |w_i ∇²ℓ_i v| + Σ_τ (Σ_{i∈τ} |∇ℓ_i·v|)(Σ_{i∈τ} |w_i ∇ℓ_i|).
-    The two sides may differ by twice that.
+    operations through at most 3 layers of width 6, errs by at most about 100·ε times G_i, the
+    sizes of the terms it is made of (``reference.gradient_magnitude``: |∇ℓ_i| itself would
+    miss a row whose terms cancel). So each side is within (n + 100)·ε·S of the exact sum:
+    S_g = Σ_i |w_i| G_i, and S_Δ = Σ_i |w_i ∇²ℓ_i v| + Σ_τ (Σ_{i∈τ} G_i·|v|)(Σ_{i∈τ} |w_i| G_i).
+    The Hessian rows' own part, |w_i ∇²ℓ_i v|, is taken at its value: a row whose Hessian
+    terms cancel is not modelled. The two sides may differ by twice that.
     """
     n = len(weights)
-    rows = [
-        (policy.grad(obs[i : i + 1], actions[i : i + 1], np.ones(1)),
-         policy.hvp(obs[i : i + 1], actions[i : i + 1], weights[i : i + 1], v))
-        for i in range(n)
-    ]  # fmt: skip
-    grads = np.array([g for g, _ in rows])
-    weighted = np.abs(weights[:, None] * grads)
-    delta_scale = np.abs(np.array([h for _, h in rows])).sum(axis=0)
+    theta = policy.get_params()
+    gaussian = isinstance(policy, GaussianMLPPolicy)
+    kind = "gaussian" if gaussian else "categorical"
+    out = policy.act_dim if gaussian else policy.n_actions
+    sizes = (policy.obs_dim, *policy.hidden_sizes, out)
+    magnitude = reference.gradient_magnitude(theta, sizes, obs, actions, kind)
+    weighted = np.abs(weights)[:, None] * magnitude
+    hessian_rows = [
+        policy.hvp(obs[i : i + 1], actions[i : i + 1], weights[i : i + 1], v) for i in range(n)
+    ]
+    delta_scale = np.abs(np.array(hessian_rows)).sum(axis=0)
     start = 0
     for length in lengths:
         part = slice(start, start + length)
-        delta_scale += np.abs(grads[part] @ v).sum() * weighted[part].sum(axis=0)
+        delta_scale += (magnitude[part] @ np.abs(v)).sum() * weighted[part].sum(axis=0)
         start += length
     factor = 2 * (n + 100) * EPS
     return factor * weighted.sum(axis=0), factor * delta_scale

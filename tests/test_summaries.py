@@ -327,17 +327,21 @@ def test_summaries_that_would_collide_or_be_read_twice_are_refused(tmp_path):
 
 
 def test_a_summary_from_before_a_setting_existed_matches_the_same_run_with_its_default(tmp_path):
-    # A summary written before hapg had checkpoint_min_seconds lacks it; the run it came from
-    # ran with the default, so summarizing that run again is the same run, not another one.
+    # A summary written before hapg had a setting lacks it; the run it came from ran with the
+    # default, so summarizing that run again is the same run, not another one.
     study = plan_study(["CartPole"], ["reinforce"], [0], tmp_path / "runs", total_steps=800,
                        settings={"batch_size": 400})  # fmt: skip
     run_study(study, jobs=1, summaries=tmp_path / "s")
     [path] = (tmp_path / "s").iterdir()
     old = json.loads(path.read_text())
-    del old["config"]["checkpoint_min_seconds"]
+    del old["config"]["max_log_weight"]
     path.write_text(json.dumps(old))
     write_summary(study.jobs[0].run_dir, tmp_path / "s", "reinforce")  # no error
-    old["config"]["checkpoint_min_seconds"] = 5.0  # another value is another setting
+    # When a run saves checkpoints does not make it another run.
+    old["config"] |= {"checkpoint_every": 3, "checkpoint_min_seconds": 5.0}
     path.write_text(json.dumps(old))
-    with pytest.raises(ValueError, match=r"other settings \(checkpoint_min_seconds\)"):
+    write_summary(study.jobs[0].run_dir, tmp_path / "s", "reinforce")  # no error
+    old["config"]["max_log_weight"] = 5.0  # another value is another setting
+    path.write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"other settings \(max_log_weight\)"):
         write_summary(study.jobs[0].run_dir, tmp_path / "s", "reinforce")

@@ -438,6 +438,35 @@ def test_checkpoints_that_fall_due_too_soon_after_the_last_are_skipped(tmp_path,
     assert load_checkpoint(run_dir)[1]["iteration"] == 4
 
 
+def test_a_checkpoint_is_written_once_the_least_time_since_the_last_has_passed(
+    tmp_path, monkeypatch
+):
+    # A clock that moves 6 s at each iteration's end (in the callback): with 10 s between
+    # checkpoints and one due every iteration, iterations 3 and 5 write one; so does the
+    # resumed run's first due one 10 s after it starts, not the first of its iterations.
+    import hapg.algos.base as base
+
+    now = [0.0]
+    monkeypatch.setattr(base.time, "monotonic", lambda: now[0])
+    run_dir = tmp_path / "run"
+    seen: list[int | None] = []
+
+    def tick(algo: hapg.algos.Algorithm) -> None:
+        path = run_dir / "checkpoint.npz"
+        seen.append(load_checkpoint(path)[1]["iteration"] if path.exists() else None)
+        now[0] += 6.0
+
+    run = _small(hapg.REINFORCE, run_dir, checkpoint_every=1, checkpoint_min_seconds=10.0)
+    run.learn(6 * 400, callback=tick)
+    assert seen == [None, None, 3, 3, 5, 5]
+    assert load_checkpoint(run_dir)[1]["iteration"] == 6  # the end's own
+    seen.clear()
+    resumed = hapg.load(run_dir)
+    resumed.verbose = 0
+    resumed.learn(10 * 400, callback=tick)
+    assert seen == [6, 6, 9, 9]
+
+
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
 def test_checkpoint_min_seconds_must_be_a_finite_time(bad):
     with pytest.raises(ValueError, match="checkpoint_min_seconds: expected 0 or more seconds"):

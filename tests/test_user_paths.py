@@ -368,9 +368,27 @@ def test_a_saved_file_resumes_into_the_out_folder_and_nowhere_else(tmp_path):
     _, saved = load_checkpoint(tmp_path / "saved.npz")
     with (tmp_path / "goes-on" / "progress.csv").open() as f:  # from where it was saved
         assert len(list(csv.DictReader(f))) == meta["iteration"] - saved["iteration"]
-    # Another run's folder is not written into.
+    # Another run's folder is not written into; a file is not a folder; a missing file is said.
     result = hapg_cli("train", "--resume", "saved.npz", "--out", "goes-on", cwd=tmp_path)
-    assert_one_line_error(result, "--out goes-on", "holds another run")
+    assert_one_line_error(result, "--out goes-on", "holds a run already", "--resume goes-on")
+    (tmp_path / "a-file").write_text("")
+    result = hapg_cli("train", "--resume", "saved.npz", "--out", "a-file", cwd=tmp_path)
+    assert_one_line_error(result, "--out a-file: a file, not a folder")
+    result = hapg_cli("train", "--resume", "no-such.npz", "--out", "x", cwd=tmp_path)
+    assert_one_line_error(result, "--resume no-such.npz: no such file or run folder")
+    # A finished run says that there is nothing left to train.
+    result = hapg_cli("train", "--resume", "goes-on", "--total-steps", "1500", "--no-progress",
+                      cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0 and "nothing to train" in result.stdout, result.stderr
+
+
+def test_a_run_folders_previous_checkpoint_resumes_there_without_its_config_json(tmp_path):
+    _run_with_two_checkpoints(tmp_path / "run")
+    (tmp_path / "run" / "config.json").unlink()  # the record lost; the checkpoints are there
+    result = hapg_cli("train", "--resume", f"run/{PREVIOUS_CHECKPOINT_NAME}", "--no-progress",
+                      "--total-steps", "1200", cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert load_checkpoint(tmp_path / "run")[1]["num_timesteps"] >= 1200
 
 
 def _rewritten(src: Path, dst: Path, drop: str = "", **header: object) -> None:
@@ -387,7 +405,7 @@ def _rewritten(src: Path, dst: Path, drop: str = "", **header: object) -> None:
     "drop, header, needle",
     [
         ("theta", {}, "no entry 'theta'"),
-        ("algo/spread_weighted_sum", {}, "no entry 'weighted_sum' of hapg's state"),
+        ("algo/spread_weighted_sum", {}, "the hapg state it holds lacks 'weighted_sum'"),
         ("", {"iteration": None}, "header has no 'iteration'"),
         ("", {"sampler_calls": "zzz"}, "header's 'sampler_calls' is 'zzz'"),
         ("", {"num_timesteps": "zzz"}, "header's 'num_timesteps' is 'zzz'"),
@@ -445,12 +463,14 @@ def test_a_module_id_is_imported_from_the_current_folder(tmp_path):
 @pytest.mark.parametrize(
     "settings, error, needle",
     [
-        ({"lr": "0.1"}, ValueError, "lr: expected a number, got '0.1'"),
-        ({"gamma": "0.9"}, ValueError, "gamma: expected a number"),
+        ({"lr": "0.1"}, ValueError, "lr: expected a real number, got '0.1'"),
+        ({"gamma": "0.9"}, ValueError, "gamma: expected a real number"),
         ({"hidden_sizes": 8}, ValueError, "hidden_sizes: expected a sequence of numbers"),
         ({"hidden_sizes": (8.5,)}, ValueError, "hidden_sizes: expected whole numbers"),
         ({"center_adv": "no"}, ValueError, "center_adv: expected True or False"),
         ({"m": "100"}, ValueError, "m: expected an integer"),
+        ({"lr": np.complex128(0.1 + 1j)}, ValueError, "lr: expected a real number"),
+        ({"lr": 10**400}, ValueError, "lr: .* is too large for a float"),
     ],
 )
 def test_a_setting_of_the_wrong_kind_is_named(settings, error, needle):
@@ -460,7 +480,7 @@ def test_a_setting_of_the_wrong_kind_is_named(settings, error, needle):
 
 def test_numpy_numbers_and_lists_are_settings_of_their_kind():
     model = hapg.ISMBPG("CartPole", verbose=0, workers=0, m=np.int64(100),
-                        mbpg_k=np.float32(0.5), hidden_sizes=[8, np.int64(4)],
+                        mbpg_k=np.float32(0.5), hidden_sizes=np.array([8, 4]),
                         weight_clip=[0, 2])  # fmt: skip
     config = model.config
     assert (config.m, config.mbpg_k, config.hidden_sizes, config.weight_clip) == (
@@ -495,18 +515,26 @@ def test_learn_evaluate_and_paths_name_a_bad_argument(tmp_path):
         hapg.load(123)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="threads: expected a count from 1"):
         hapg.set_num_threads(-1)
-    with pytest.raises(TypeError, match="threads: expected a whole number"):
+    with pytest.raises(ValueError, match=r"threads: expected a count from 1 to \d+, got 10{40}$"):
+        hapg.set_num_threads(10**40)
+    with pytest.raises(TypeError, match=r"threads: expected a whole number, got 2\.0"):
         hapg.set_num_threads(2.0)  # type: ignore[arg-type]
 
 
 def test_cli_flags_that_would_be_clamped_or_overridden_are_refused(tmp_path):
     for args, needle in (
         (["--set", "lr=0.1", "--set", "lr=0.2"], "--set lr: given twice"),
-        (["--set", "total_steps=7000"], "--set total_steps: use --total-steps instead"),
-        (["--set", "workers=1"], "--set workers: use --workers instead"),
+        (
+            ["--set", "total_steps=7000", "--total-steps", "1000"],
+            "--set total_steps: given with --total-steps too",
+        ),
+        (["--set", "workers=1", "--workers", "0"], "--set workers: given with --workers too"),
         (["--set", "=3"], "with a setting's name as KEY"),
     ):
         assert_one_line_error(hapg_cli("train", *args, cwd=tmp_path), needle)
+    clash = hapg_cli("compare", "--envs", "CartPole", "--out", "s", "--total-steps", "10",
+                     "--set", "total_steps=20", cwd=tmp_path)  # fmt: skip
+    assert_one_line_error(clash, "--set total_steps: given with --total-steps too")
     result = hapg_cli("train", "--log-interval", "0", cwd=tmp_path)
     assert result.returncode == 2 and "--log-interval: expected 1 or more" in result.stderr
     result = hapg_cli("train", "extra", cwd=tmp_path)
@@ -520,14 +548,24 @@ def test_cli_flags_that_would_be_clamped_or_overridden_are_refused(tmp_path):
 
 
 def test_a_run_records_the_commit_its_code_was_built_from():
+    import re
     import subprocess
 
     from hapg import _core
     from hapg.metadata import run_metadata
 
-    checkout = subprocess.run(["git", "rev-parse", "HEAD"], cwd=TESTS, capture_output=True,
-                              text=True)  # fmt: skip
-    if checkout.returncode != 0:
-        pytest.skip("the tests do not sit in a git checkout")
-    assert len(_core.__git_commit__) == 40  # built from the checkout the tests are in
-    assert run_metadata()["git_commit"] in (_core.__git_commit__, checkout.stdout.strip())
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", *args], cwd=TESTS.parent, capture_output=True, text=True)
+
+    top = git("rev-parse", "--show-toplevel")
+    if top.returncode != 0 or Path(top.stdout.strip()).resolve() != TESTS.parent.resolve():
+        pytest.skip("the tests do not sit in a git checkout of hapg")
+    built = _core.__git_commit__
+    assert re.fullmatch(r"[0-9a-f]{40}|[0-9a-f]{64}", built), built  # built from this checkout
+    # A commit of this repository, and HEAD's or one before it (not another repository's).
+    assert git("merge-base", "--is-ancestor", built, "HEAD").returncode == 0, built
+    # Run from the checkout itself (an editable install): its HEAD; installed with pip: the
+    # commit the extension was built from.
+    editable = Path(hapg.__file__).parent.parent.resolve() == TESTS.parent.resolve()
+    head = git("rev-parse", "HEAD").stdout.strip()
+    assert run_metadata()["git_commit"] == (head if editable else built)

@@ -30,7 +30,13 @@ from hapg import _core
 from hapg.algos.diagnostics import Correction, record_diagnostics
 from hapg.baselines import LinearFeatureBaseline
 from hapg.batch import Batch
-from hapg.checkpoint import CHECKPOINT_NAME, check_run_record, load_checkpoint, save_checkpoint
+from hapg.checkpoint import (
+    CHECKPOINT_NAME,
+    check_run_record,
+    holds_run,
+    load_checkpoint,
+    save_checkpoint,
+)
 from hapg.config import RunConfig
 from hapg.evaluation import evaluate_policy
 from hapg.logger import Logger
@@ -591,7 +597,8 @@ class Algorithm:
         try:
             self._save(path, keep_previous=False)
         except OSError as e:  # named for the file asked for, not for its temporary name
-            raise type(e)(e.errno, e.strerror, str(path)) from None
+            e.filename = str(path)
+            raise
 
     def _save_run_checkpoint(self) -> None:
         """The run folder's checkpoint, keeping the one it replaces beside it when that one is
@@ -659,8 +666,8 @@ class Algorithm:
         }
         try:
             algo._set_state({"theta": arrays["theta"], **prefixed, "counters": counters})
-        except KeyError as e:  # an entry of the method's own state
-            raise CheckpointContentError(f"it has no entry {e} of {cls.name}'s state") from None
+        except KeyError as e:  # a part of the method's or the baseline's saved state
+            raise CheckpointContentError(f"the {cls.name} state it holds lacks {e}") from None
         algo.elapsed_seconds = elapsed_seconds
         algo._csv_rows = csv_rows
         algo._saved_iteration = counters[1]  # the next save keeps an earlier one
@@ -821,6 +828,10 @@ def _read_header(
     if not isinstance(meta.get("config", {}), dict):
         raise CheckpointContentError(f"its header's 'config' is {meta['config']!r}, not settings")
     config = entry("config", RunConfig.from_dict)
+    try:  # the kinds only: a value that a later hapg refuses still loads, as it trained
+        config._check_types()
+    except ValueError as e:
+        raise CheckpointContentError(f"its header's settings: {e}") from None
     calls = entry("sampler_calls", lambda c: {int(k): int(v) for k, v in c.items()})
     counters = (entry("num_timesteps", int), entry("iteration", int), calls)
     return config, counters, entry("elapsed_seconds", float), entry("csv_rows", int)
@@ -845,7 +856,12 @@ def load(path: str | Path, *, run_dir: str | Path | None = None, env: Any = None
         raise ValueError(f"{path}: unknown algorithm {meta.get('algo')!r}")
     source = None
     if env is not None:
-        source = env_source(env, int(meta["config"].get("workers", RunConfig.workers)))[1]
+        config = meta.get("config")
+        workers = config.get("workers", RunConfig.workers) if isinstance(config, dict) else 0
+        try:
+            source = env_source(env, int(workers))[1]
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
     elif meta.get("env_made_by", "id") != "id":
         raise ValueError(
             f"{path}: this run's env was made from {_article(meta['env_made_by'])}, not from its id "
@@ -853,9 +869,7 @@ def load(path: str | Path, *, run_dir: str | Path | None = None, env: Any = None
         )
     # A folder that holds no run yet: the saved state goes on there as a run of its own, with
     # a progress.csv that starts at its next iteration.
-    new_folder = run_dir is not None and not any(
-        (Path(run_dir) / name).exists() for name in ("config.json", "progress.csv", CHECKPOINT_NAME)
-    )
+    new_folder = run_dir is not None and not holds_run(Path(run_dir))
     try:
         algo = cls._from_checkpoint(
             arrays, meta, None if run_dir is None else Path(run_dir), source

@@ -1162,21 +1162,24 @@ impl CategoricalMLP {
 #[pyfunction]
 fn set_num_threads(threads: &Bound<'_, PyAny>) -> PyResult<()> {
     let max = crate::parallel::MAX_THREADS;
-    // Taken as any integer, so that a negative or huge count gets this message rather than
-    // PyO3's overflow error.
-    let count = threads.extract::<i128>().map_err(|_| {
-        PyTypeError::new_err(format!(
-            "threads: expected a whole number, got a {}",
-            type_name(threads)
-        ))
-    })?;
-    if !(1..=max as i128).contains(&count) {
-        return Err(PyValueError::new_err(format!(
-            "threads: expected a count from 1 to {max}, got {count}"
+    // Any Python int is taken, so that a negative or huge count gets the range's message
+    // rather than PyO3's overflow error.
+    if !threads.is_instance_of::<pyo3::types::PyInt>() {
+        return Err(PyTypeError::new_err(format!(
+            "threads: expected a whole number, got {}",
+            threads.repr()?
         )));
     }
-    crate::parallel::set_num_threads(count as usize);
-    Ok(())
+    match threads.extract::<i128>() {
+        Ok(count) if (1..=max as i128).contains(&count) => {
+            crate::parallel::set_num_threads(count as usize);
+            Ok(())
+        }
+        _ => Err(PyValueError::new_err(format!(
+            "threads: expected a count from 1 to {max}, got {}",
+            threads.repr()?
+        ))),
+    }
 }
 
 /// While `on`, batched calls from the calling thread run on it alone (same bits).
