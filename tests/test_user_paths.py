@@ -448,6 +448,10 @@ def test_an_env_instance_without_a_time_limit_asks_for_a_horizon():
         hapg.REINFORCE(NoLimitEnv(), verbose=0, workers=0)
     model = hapg.REINFORCE(NoLimitEnv(), verbose=0, workers=0, horizon=5, batch_size=10)
     assert model.learn(10).config.horizon == 5
+    # A TimeLimit put on by hand has no spec; its limit is the horizon all the same.
+    limited = gym.wrappers.TimeLimit(NoLimitEnv(), max_episode_steps=7)
+    model = hapg.REINFORCE(limited, verbose=0, workers=0, batch_size=10)
+    assert model.config.horizon == 7 and model.config.env == "NoLimitEnv"
 
 
 def test_a_module_id_is_imported_from_the_current_folder(tmp_path):
