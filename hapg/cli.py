@@ -506,9 +506,16 @@ COMMANDS = {"train": _train, "evaluate": _evaluate, "compare": _compare, "plot":
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hapg`` command; returns the exit code."""
-    args, unknown = _parser().parse_known_args(argv)
+    parser = _parser()
+    args, unknown = parser.parse_known_args(argv)
     if unknown:
-        args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        # Reported by the parser whose place it is in: before the command's name, the top
+        # level's; after it, the command's.
+        given = sys.argv[1:] if argv is None else list(argv)
+        before = given.index(unknown[0]) < given.index(args.command)
+        (parser if before else args.command_parser).error(
+            f"unrecognized arguments: {' '.join(unknown)}"
+        )
     # --env module:Id imports the module from the current folder too, as `python -m hapg`
     # does (a console script's sys.path starts at its own folder). Last, so that a file here
     # does not hide an installed package.

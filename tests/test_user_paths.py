@@ -544,6 +544,9 @@ def test_cli_flags_that_would_be_clamped_or_overridden_are_refused(tmp_path):
     result = hapg_cli("train", "extra", cwd=tmp_path)
     assert result.returncode == 2 and "usage: hapg train" in result.stderr
     assert "unrecognized arguments: extra" in result.stderr
+    result = hapg_cli("--bogus", "train", cwd=tmp_path)
+    assert result.returncode == 2 and "usage: hapg [-h]" in result.stderr
+    assert "unrecognized arguments: --bogus" in result.stderr
     (tmp_path / "a-file").write_text("")
     assert_one_line_error(
         hapg_cli("train", "--out", "a-file", cwd=tmp_path), "a file, not a folder"
