@@ -236,21 +236,26 @@ class RunConfig:
         names the first that is not."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.type == "str" and not isinstance(value, str):
+            # The annotation as written ("float", "tuple[int, ...]"), whether or not the
+            # module postpones its annotations' evaluation.
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+            if isinstance(f.type, type(tuple[int, ...])):
+                kind = str(f.type)
+            if kind == "str" and not isinstance(value, str):
                 raise ValueError(f"{f.name}: expected a string, got {value!r}")
-            if f.type == "bool":
+            if kind == "bool":
                 if not isinstance(value, (bool, np.bool_)):
                     raise ValueError(f"{f.name}: expected True or False, got {value!r}")
                 setattr(self, f.name, bool(value))
-            if f.type == "float":
+            if kind == "float":
                 setattr(self, f.name, _number(f.name, value))
-            if f.type.startswith("tuple["):
+            if kind.startswith("tuple["):
                 if isinstance(value, np.ndarray) and value.ndim == 1:
                     value = value.tolist()
                 if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
                     raise ValueError(f"{f.name}: expected a sequence of numbers, got {value!r}")
                 values = tuple(_number(f.name, v) for v in value)
-                if f.type == "tuple[int, ...]":
+                if kind == "tuple[int, ...]":
                     if not all(v.is_integer() for v in values):
                         raise ValueError(f"{f.name}: expected whole numbers, got {value!r}")
                     setattr(self, f.name, tuple(int(v) for v in values))
