@@ -69,8 +69,9 @@ class Batch:
     # for Ψ, the baseline's prediction and its fit) and are read-only, as the batch is.
 
     # Each in as few calls as can make it: the first reads of an iteration come just after
-    # the env's steps have filled the caches, where every numpy call costs about 10 µs (the
-    # numpy form of step_index, five calls, took 66 µs there against 7 µs warm).
+    # the env's steps have filled the caches, where each numpy call is slow. There, the numpy
+    # form of step_index (five calls) took 25–44 µs and the core's one call 5–10 µs (medians
+    # of three runs of `python benchmarks/first_reads.py`, Reacher IS-MBPG).
 
     @cached_property
     def starts(self) -> NDArray[np.int64]:

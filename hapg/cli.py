@@ -409,7 +409,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     algo = hapg.load(args.run_dir / CHECKPOINT_NAME if is_dir else args.run_dir)
     folder = None
     if args.video:
-        base = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent
+        base = args.run_dir if is_dir else args.run_dir.parent
         folder = base / "videos"
     mean, std = algo.evaluate(
         args.episodes, deterministic=not args.stochastic, seed=args.seed, video_folder=folder

@@ -23,7 +23,8 @@ def run_metadata() -> dict[str, Any]:
     # editable install); otherwise the one its extension was built from, since pip install .
     # copies the code out of the checkout (into site-packages, which may itself sit inside a
     # checkout whose HEAD has moved on since).
-    commit = getattr(hapg._core, "__git_commit__", "") or None  # an extension built before 0.1.0's
+    # (An extension built before it recorded its commit has no __git_commit__.)
+    commit = getattr(hapg._core, "__git_commit__", "") or None
     package = Path(hapg.__file__).parent
     if (package.parent / "pyproject.toml").exists() and (package.parent / "Cargo.toml").exists():
         try:

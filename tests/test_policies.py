@@ -1325,3 +1325,21 @@ def test_float32_observations_act_as_their_exact_float64_widening():
     for dtype in (np.int64, np.float16, np.longdouble):
         with pytest.raises(ValueError, match="obs: expected a numpy array of dtype float64"):
             GAUSS.mode(obs64.astype(dtype))
+
+
+@given(cases())
+def test_gradient_magnitude_bounds_every_rows_gradient(case: Case) -> None:
+    """The composition tolerances rest on reference.gradient_magnitude: it must bound |∇ℓ_i|
+    entry by entry (it bounds the terms ∇ℓ_i is a sum of), in the same layout as θ. A layout
+    slip or a dropped factor would put a gradient entry above its bound."""
+    p = case.policy
+    gaussian = isinstance(p, GaussianMLPPolicy)
+    sizes = (p.obs_dim, *p.hidden_sizes, p.act_dim if gaussian else p.n_actions)
+    kind = "gaussian" if gaussian else "categorical"
+    magnitude = reference.gradient_magnitude(case.theta, sizes, case.obs, case.actions, kind)
+    rows = np.array(
+        [p.grad(case.obs[i : i + 1], case.actions[i : i + 1], np.ones(1)) for i in range(case.n)]
+    )
+    assert magnitude.shape == rows.shape
+    # |∇ℓ_i| is itself a rounded sum of those terms, so it may exceed them by its rounding.
+    assert np.all(np.abs(rows) <= magnitude * (1 + 100 * EPS))
