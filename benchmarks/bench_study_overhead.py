@@ -34,6 +34,12 @@ rest per probe (what a faster hapg could remove) and, with ``workers=0``, where 
   corrections, log-probabilities);
 * **other**: the rest, Python's own work between them (Ψ, logging, checkpoints).
 
+Before it measures, it writes once to three quarters of the free memory and frees it again
+(``--cold-memory`` skips this): on a VM whose host backs the guest's memory only at its first
+write, a run's first iterations would otherwise pay microseconds a page for their fresh buffers
+(benchmarks/warm_memory.py). That is a cost of the VM, once in its life, not of a study's
+iterations.
+
 Where a method's ``default`` preset stops the run before half the window is done (the family's
 defaults were tuned on the cart-pole and carried over; an importance log-weight past
 ``max_log_weight`` stops most of them), the window is run again with the step size divided by
@@ -55,6 +61,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
+from warm_memory import touch_free_memory
 
 import hapg
 import hapg.sampling
@@ -219,6 +226,11 @@ def main() -> None:
     parser.add_argument("--methods", default=",".join(METHOD_NAMES))
     parser.add_argument("--workers", default="0,2")
     parser.add_argument("--windows", default="early,late")
+    parser.add_argument(
+        "--cold-memory",
+        action="store_true",
+        help="skip writing to the free memory first (see benchmarks/warm_memory.py)",
+    )
     args = parser.parse_args()
     tasks, methods = args.tasks.split(","), args.methods.split(",")
     workers = [int(w) for w in args.workers.split(",")]
@@ -226,6 +238,8 @@ def main() -> None:
     hapg.set_num_threads(1)  # as hapg compare runs each job (compare._run_job): one core a job
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"hapg {hapg.__version__}")  # fmt: skip
+    if not args.cold_memory:
+        print(f"# {touch_free_memory()}", flush=True)
     print(f"# load average before: {os.getloadavg()[0]:.2f}", flush=True)
     print("| task | method | workers | window | ep. length | probes | wall (s) | env µs/probe "
           "| rest µs/probe | sampling | fit | passes | other | share outside | note |")  # fmt: skip

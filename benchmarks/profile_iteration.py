@@ -28,6 +28,7 @@ from collections import defaultdict
 from typing import Any
 
 import bench_study_overhead as study
+from warm_memory import touch_free_memory
 
 import hapg
 import hapg.algos.base as base
@@ -51,8 +52,11 @@ def main() -> None:
         "--probes", type=int, default=None, help="window length (default: the benchmark's)"
     )
     parser.add_argument("--no-tensorboard", action="store_true")
+    parser.add_argument("--cold-memory", action="store_true", help="as in bench_study_overhead.py")
     args = parser.parse_args()
     hapg.set_num_threads(1)
+    if not args.cold_memory:
+        print(f"# {touch_free_memory()}", flush=True)
     if args.probes:
         study.window_steps = lambda task: args.probes  # type: ignore[assignment]
     if args.no_tensorboard:

@@ -1,0 +1,64 @@
+"""Write once to most of the machine's free memory, so that a benchmark does not pay for the
+host backing a VM's memory.
+
+Run (from the repository root), to see whether a machine does this (the second write is then
+many times faster than the first)::
+
+    python benchmarks/warm_memory.py
+
+bench_study_overhead.py and profile_iteration.py call :func:`touch_free_memory` in their own
+process before they measure.
+
+Why: some VMs' hosts back a guest's memory only when the guest first writes to it, and take it
+back once it is freed. On the 2-core Zen 5 VM of benchmarks/results_study_overhead.txt, 18.3 GB
+took 28-52 s to write the first time in a process and 1.5-1.7 s the second (freed in between),
+and 10 minutes later the first write was slow again. A run's fresh buffers then cost
+microseconds a page: there, the baseline's first fits of 500 Humanoid rows in a fresh process
+took 9-15 ms instead of 3.5 in 5 of 13 runs, and in none of 8 run right after 14 GB had been
+written (benchmarks/results_study_overhead.txt, the 12:08 section). That is the VM's cost, not
+one of a study's iterations: a process that has run for a while reuses the pages it freed.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+CHUNK = 1 << 28  # 256 MiB a chunk, held until the end, so that every chunk is a new page range
+
+
+def available_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo, or None where there is none (not Linux)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def touch_free_memory(fraction: float = 0.75) -> str:
+    """Write to ``fraction`` of the available memory, twice, freeing it in between and after;
+    returns a line for a results file with how long each pass took."""
+    available = available_bytes()
+    if available is None:
+        return "memory not touched first: no /proc/meminfo here"
+    chunks = max(1, int(available * fraction) // CHUNK)
+    seconds = []
+    for _ in range(2):
+        started = time.perf_counter()
+        held = [np.ones(CHUNK, dtype=np.uint8) for _ in range(chunks)]
+        seconds.append(time.perf_counter() - started)
+        del held
+    gb = chunks * CHUNK / 1e9
+    return (
+        f"memory touched first: {gb:.1f} GB written in {seconds[0]:.1f} s, then again in "
+        f"{seconds[1]:.1f} s (see benchmarks/warm_memory.py)"
+    )
+
+
+if __name__ == "__main__":
+    print(touch_free_memory())
