@@ -11,7 +11,8 @@ early window; ``--probes`` sets its length) with the pieces of an iteration wrap
 for each piece its time per probe, its calls, its median time a call (its own time: what the
 wrapped pieces it calls took is left out) and its minor page faults a call. Everything is
 counted from the end of the first iteration to the end of the last. The wrappers add about a
-microsecond a call. ``--no-tensorboard`` runs without TensorBoard events, for the logger's cost.
+microsecond a call. ``--no-tensorboard`` runs without TensorBoard events, for the logger's cost;
+``--cold-memory`` skips writing the free memory first (see benchmarks/warm_memory.py).
 
 The names give what each piece is; "rollout outside env" is the rollout's time outside
 env.step and env.reset, "the rest" the window's wall time less the env's and every piece's.
