@@ -37,8 +37,8 @@ rest per probe (what a faster hapg could remove) and, with ``workers=0``, where 
 Before it measures, it writes once to three quarters of the free memory and frees it again
 (``--cold-memory`` skips this): on a VM whose host backs the guest's memory only at its first
 write, a run's first iterations would otherwise pay microseconds a page for their fresh buffers
-(benchmarks/warm_memory.py). That is a cost of the VM, once in its life, not of a study's
-iterations.
+(benchmarks/warm_memory.py). That is a cost of the VM's memory, not of a study's iterations: a
+job that has run a while reuses pages it has already written.
 
 Where a method's ``default`` preset stops the run before half the window is done (the family's
 defaults were tuned on the cart-pole and carried over; an importance log-weight past
