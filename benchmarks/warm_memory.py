@@ -12,10 +12,10 @@ process before they measure.
 Why: some VMs' hosts back a guest's memory only when the guest first writes to it, and take it
 back once it is freed. On the 2-core Zen 5 VM of benchmarks/results_study_overhead.txt, 18.3 GB
 took 28-52 s to write the first time in a process and 1.5-1.7 s the second (freed in between),
-and 10 minutes later the first write was slow again. A run's fresh buffers then cost
+and a new process's first write, a minute later, was slow again. A run's fresh buffers then cost
 microseconds a page: there, in 5 of 13 fresh processes, one or more of a Humanoid run's first
 baseline fits of 500 rows took 9-15 ms instead of 3.5, and in none of 8 run right after 14 GB
-had been written (benchmarks/results_study_overhead.txt, the 12:08 section). That is the VM's cost, not
+had been written (benchmarks/results_study_overhead.txt, the 11:49 section). That is the VM's cost, not
 one of a study's iterations: a process that has run for a while reuses the pages it freed.
 """
 
