@@ -1,5 +1,5 @@
-"""Write once to most of the machine's free memory, so that a benchmark does not pay for the
-host backing a VM's memory.
+"""Write to most of the machine's free memory and free it, so that a benchmark does not pay for
+the host backing a VM's memory.
 
 Run (from the repository root), to see whether a machine does this (the second write is then
 many times faster than the first)::
@@ -12,11 +12,12 @@ process before they measure.
 Why: some VMs' hosts back a guest's memory only when the guest first writes to it, and take it
 back once it is freed. On the 2-core Zen 5 VM of benchmarks/results_study_overhead.txt, 18.3 GB
 took 28-52 s to write the first time in a process and 1.5-1.7 s the second (freed in between),
-and a new process's first write, a minute later, was slow again. A run's fresh buffers then cost
-microseconds a page: there, in 5 of 13 fresh processes, one or more of a Humanoid run's first
-baseline fits of 500 rows took 9-15 ms instead of 3.5, and in none of 8 run right after 14 GB
-had been written (benchmarks/results_study_overhead.txt, the 11:49 section). That is the VM's cost, not
-one of a study's iterations: a process that has run for a while reuses the pages it freed.
+and a new process's first write, a minute later, was slow again
+(benchmarks/results_warm_memory.txt). A run's fresh buffers then cost microseconds a page:
+there, in 5 of 13 fresh processes, one or more of a Humanoid run's first baseline fits of 500
+rows took 9-15 ms instead of 3.5, and in none of 8 run right after 14 GB had been written
+(benchmarks/results_study_overhead.txt, the 11:49 section). That is the VM's cost, not one of a
+study's iterations, which reuse buffers the run has already written.
 """
 
 from __future__ import annotations
