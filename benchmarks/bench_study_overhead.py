@@ -34,7 +34,11 @@ rest per probe (what a faster hapg could remove) and, with ``workers=0``, where 
   corrections, log-probabilities);
 * **other**: the rest, Python's own work between them (Ψ, logging, checkpoints).
 
-Before it measures, it writes once to three quarters of the free memory and frees it again
+``--repeats 3`` measures each cell three times, back to back, and keeps the run of the median
+share, whose note gives all three: the host's speed moves by tens of percent from one minute to
+the next.
+
+Before it measures, it writes to three quarters of the free memory and frees it again
 (``--cold-memory`` skips this): on a VM whose host backs the guest's memory only at its first
 write, a run's first iterations would otherwise pay microseconds a page for their fresh buffers
 (benchmarks/warm_memory.py). That is a cost of the VM's memory, not of a study's iterations: a
@@ -220,12 +224,35 @@ def measure_whole_window(task: str, method: str, workers: int, window: str) -> d
     return r
 
 
+def median_run(task: str, method: str, workers: int, window: str, repeats: int) -> dict[str, Any]:
+    """:func:`measure_whole_window` ``repeats`` times, back to back: the run whose share is the
+    median (the host's speed moves by tens of percent from minute to minute), its note naming
+    every run's share."""
+    runs = [measure_whole_window(task, method, workers, window) for _ in range(max(repeats, 1))]
+    if len(runs) == 1:
+        return runs[0]
+    valid = sorted((r for r in runs if r["valid"]), key=lambda r: r["share"])
+    if not valid:
+        return runs[0]
+    chosen = dict(valid[(len(valid) - 1) // 2])
+    shares = " / ".join(f"{100 * r['share']:.1f}" if r["valid"] else "—" for r in runs)
+    median = f"median of {len(runs)} runs ({shares} %)"
+    chosen["note"] = f"{median}; {chosen['note']}" if chosen["note"] else median
+    return chosen
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--methods", default=",".join(METHOD_NAMES))
     parser.add_argument("--workers", default="0,2")
     parser.add_argument("--windows", default="early,late")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="measure each cell this many times and keep the run of the median share",
+    )
     parser.add_argument(
         "--cold-memory",
         action="store_true",
@@ -250,7 +277,7 @@ def main() -> None:
         for method in methods:
             for w in workers:
                 for window in windows:
-                    r = measure_whole_window(task, method, w, window)
+                    r = median_run(task, method, w, window, args.repeats)
                     share = f"{100 * r['share']:.1f} %" if r["valid"] else "—"
                     pieces = r["pieces"] or {}
                     split = " | ".join(
