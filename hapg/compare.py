@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from hapg.checkpoint import CHECKPOINT_NAME, load_checkpoint
-from hapg.config import CHECKPOINT_SETTINGS, RunConfig, setting_defaults
+from hapg.config import RunConfig, differing_settings, setting_defaults
 from hapg.presets import make_config, settings_for, task_name
 from hapg.sampling import (
     UNGUARDED_EXIT,
@@ -154,21 +154,16 @@ def _check_same_settings(run_dir: Path, config: RunConfig) -> None:
         existing = json.loads(path.read_text())["config"]
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path}: cannot read the run's settings ({e})") from None
-    # A longer budget continues the same run; when it saves checkpoints does not change it.
-    ignore = {"total_steps", *CHECKPOINT_SETTINGS}
-    # A setting added to hapg after the run was made has its default value there, and a run
-    # made before the methods shared the axes has its method's own (RunConfig.from_dict).
-    defaults = setting_defaults()
+    # A run made before the methods shared the axes has its method's own (RunConfig.from_dict).
     if isinstance(existing, dict) and "correction" not in existing:
         try:
+            defaults = setting_defaults()
             known = {k: v for k, v in existing.items() if k in defaults or k in ("env", "algo")}
             existing = RunConfig.from_dict(known).to_dict()
         except (TypeError, ValueError):
             pass  # compared as it is: the mismatch names what differs
-    mismatched = sorted(
-        k
-        for k, v in config.to_dict().items()
-        if k not in ignore and existing.get(k, defaults.get(k)) != v
+    mismatched = differing_settings(
+        existing if isinstance(existing, dict) else {}, config.to_dict()
     )
     if mismatched:
         raise ValueError(

@@ -93,6 +93,21 @@ def setting_defaults() -> dict[str, Any]:
     )
 
 
+def differing_settings(recorded: Mapping[str, Any], other: Mapping[str, Any]) -> list[str]:
+    """The RunConfig settings in which two records of a run's settings (as JSON gives them
+    back) differ, sorted. A longer budget continues the same run and when it saves checkpoints
+    does not change its numbers, so ``total_steps`` and :data:`CHECKPOINT_SETTINGS` do not
+    count; a setting that a record lacks (made before hapg had it) counts as its default."""
+    defaults = setting_defaults()
+    ignore = {"total_steps", *CHECKPOINT_SETTINGS}
+    return sorted(
+        f.name
+        for f in fields(RunConfig)
+        if f.name not in ignore
+        and recorded.get(f.name, defaults.get(f.name)) != other.get(f.name, defaults.get(f.name))
+    )
+
+
 def used_settings(config: RunConfig) -> set[str]:
     """The RunConfig fields that a run with these axes reads; the rest it ignores."""
     used = set(COMMON_SETTINGS)

@@ -47,7 +47,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hapg import stats
-from hapg.config import CHECKPOINT_SETTINGS, method_name, setting_defaults
+from hapg.config import differing_settings, method_name
 from hapg.presets import task_name
 
 __all__ = [
@@ -324,16 +324,7 @@ def write_summary(
         if not isinstance(existing, dict):
             existing = {}  # a damaged summary of this run: replaced
         mine = json.loads(json.dumps(summary["config"]))  # as it reads back (lists for tuples)
-        # A longer budget continues the same run (as hapg compare resumes it), and when a run
-        # saves checkpoints does not change its numbers. A setting added to hapg after one of
-        # the two runs was made compares as its default.
-        defaults = setting_defaults()
-        ignore = {"total_steps", *CHECKPOINT_SETTINGS}
-        differ = sorted(
-            k
-            for k in set(existing) | set(mine)
-            if k not in ignore and existing.get(k, defaults.get(k)) != mine.get(k, defaults.get(k))
-        )
+        differ = differing_settings(existing, mine)  # a longer budget is the same run
         if existing and differ:
             raise ValueError(
                 f"{path} holds a run of other settings ({', '.join(differ)}); give this study "
