@@ -14,10 +14,10 @@ back once it is freed. On the 2-core Zen 5 VM of benchmarks/results_study_overhe
 took 28-52 s to write the first time in a process and 1.5-1.7 s the second (freed in between),
 and a new process's first write, a minute later, was slow again
 (benchmarks/results_warm_memory.txt). A run's fresh buffers then cost microseconds a page:
-there, in 5 of 13 fresh processes, one or more of a Humanoid run's first baseline fits of 500
-rows took 9-15 ms instead of 3.5, and in none of 8 run right after 14 GB had been written
-(benchmarks/results_study_overhead.txt, the 11:49 section). That is the VM's cost, not one of a
-study's iterations, which reuse buffers the run has already written.
+in `python benchmarks/fresh_fits.py` there, a fresh process's first Humanoid-sized fit (5002
+rows) took 45 and 79 ms in 2 of 8 processes without the write, against 32-34 ms in the other
+6, and 32-35 ms in all 8 with it (the same file). That is the VM's cost, not one of a study's
+iterations, which reuse buffers the run has already written.
 """
 
 from __future__ import annotations
