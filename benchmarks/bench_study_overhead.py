@@ -34,6 +34,12 @@ rest per probe (what a faster hapg could remove) and, with ``workers=0``, where 
   corrections, log-probabilities);
 * **other**: the rest, Python's own work between them (Ψ, logging, checkpoints).
 
+The last column but one, also for ``workers=0``, is the share the run would have had if each of
+its baseline fits had cost only its multiply-adds (the Gram matrix and the Cholesky factor) at
+the rate that a large fit's Gram matrix streams at, measured just before the window
+(:func:`gram_multiply_add_rate`). No fit gets there, so it bounds what a faster fit could
+gain: a cell that misses the target in that column too cannot be brought under it by the fit.
+
 ``--repeats 3`` measures each cell three times, back to back, and keeps the run of the median
 share, whose note gives all three: the host's speed moves by tens of percent from one minute to
 the next.
@@ -59,16 +65,19 @@ import functools
 import math
 import os
 import platform
+import statistics
 import tempfile
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from warm_memory import touch_free_memory
 
 import hapg
 import hapg.sampling
+from hapg import _core
 from hapg.algos import ALGORITHMS
 from hapg.baselines import LinearFeatureBaseline
 from hapg.methods import METHOD_NAMES
@@ -118,6 +127,15 @@ def time_spent(totals: dict[str, float], counting: list[bool]) -> Iterator[None]
 
     patched.append((hapg.sampling, "rollout", rollout))
     hapg.sampling.rollout = rollout_outside_env  # what Sampler.collect calls with no workers
+    fit = LinearFeatureBaseline.fit
+
+    def counted_fit(self: LinearFeatureBaseline, batch: Any, targets: Any) -> None:
+        if counting[0]:
+            totals["fit_madds"] += fit_multiply_adds(batch.n_steps, batch.obs[0].size)
+        return fit(self, batch, targets)
+
+    patched.append((LinearFeatureBaseline, "fit", fit))
+    LinearFeatureBaseline.fit = counted_fit  # type: ignore[method-assign]
     patch(LinearFeatureBaseline, "fit", "fit", LinearFeatureBaseline.fit)
     for name in PASSES:
         patch(_MLPPolicy, name, "passes", getattr(_MLPPolicy, name))
@@ -126,6 +144,42 @@ def time_spent(totals: dict[str, float], counting: list[bool]) -> Iterator[None]
     finally:
         for owner, name, original in reversed(patched):
             setattr(owner, name, original)
+
+
+def fit_multiply_adds(rows: int, obs_dim: int) -> float:
+    """The multiply-adds of one baseline fit of ``rows`` steps, as the core chooses its form
+    (rust/src/baseline.rs, ``fit``): the Gram matrix's upper triangle and its Cholesky
+    factorization, f²n/2 + f³/6 (primal) or n²f/2 + n³/6 (dual), f = 2·obs_dim + 4 features."""
+    n, f = float(rows), float(2 * obs_dim + 4)
+    return min(f * f * n / 2 + f**3 / 6, n * n * f / 2 + n**3 / 6)
+
+
+def gram_multiply_add_rate(obs_dim: int = 348, rows: tuple[int, int] = (1000, 9000)) -> float:
+    """Multiply-adds a second of the core's fit of Humanoid-sized features, at the margin: the
+    difference of two primal fits' median times (of five) over the difference of their Gram
+    matrices' f²n/2 multiply-adds. That is the rate the Gram matrix streams at, packing and
+    features included, with the fixed costs (the Cholesky, the copies) left out; measured here,
+    in the same run, because the host's speed moves. Every fit's multiply-adds at this rate is
+    a floor that no fit reaches: the Cholesky and the small dual fits run slower."""
+    rng = np.random.default_rng(0)
+    f = 2 * obs_dim + 4
+    medians = []
+    for n in rows:
+        obs, targets = rng.standard_normal((n, obs_dim)), rng.standard_normal(n)
+        step_index = (np.arange(n) % 500).astype(np.int64)
+        times = []
+        for _ in range(5):
+            started = time.perf_counter()
+            _core.linear_baseline_fit(obs, step_index, targets, 1e-5, 5)
+            times.append(time.perf_counter() - started)
+        medians.append(statistics.median(times))
+    return f * f * (rows[1] - rows[0]) / 2 / (medians[1] - medians[0])
+
+
+def at_floor_share(env: float, wall: float, fit: float, fit_floor: float) -> float:
+    """The share outside env stepping had the fit taken ``fit_floor`` seconds, not ``fit``."""
+    wall = wall - fit + fit_floor
+    return 1 - env / wall if wall > 0 else math.nan
 
 
 class NeverEndsEarly(gym.Wrapper):
@@ -151,13 +205,14 @@ def window_steps(task: str) -> int:
 def measure(
     task: str, method: str, workers: int, window: str, step_scale: float = 1.0
 ) -> dict[str, Any]:
+    madd_rate = gram_multiply_add_rate()  # just before the window: the host's speed moves
     env: Any = task if window == "early" else functools.partial(late_env, task)
     cls = ALGORITHMS[method]
     settings = {}
     if step_scale != 1.0:
         key = "mbpg_k" if method in ("ismbpg", "hambpg") else "lr"
         settings[key] = getattr(make_config(task, method, preset="default"), key) * step_scale
-    totals = {"sampling": 0.0, "fit": 0.0, "passes": 0.0}
+    totals = {"sampling": 0.0, "fit": 0.0, "passes": 0.0, "fit_madds": 0.0}
     counting = [False]  # from the end of the first iteration on
     with tempfile.TemporaryDirectory() as run_dir, time_spent(totals, counting):
         algo = cls(env, preset="default", seed=0, workers=workers, verbose=0, run_dir=run_dir,
@@ -186,7 +241,8 @@ def measure(
         # time (as in bench_training_share.py).
         critical_env = t["critical_env_seconds"] - marks[0][2]
     per_probe = 1e6 / max(probes, 1)
-    pieces = {k: per_probe * (marks[-1][3][k] - marks[0][3][k]) for k in totals}
+    done = {k: marks[-1][3][k] - marks[0][3][k] for k in totals}
+    pieces = {k: per_probe * done[k] for k in ("sampling", "fit", "passes")}
     rest_us = per_probe * (steady_wall - critical_env)
     return {
         "iterations": len(marks),
@@ -198,6 +254,10 @@ def measure(
         # With workers the rollouts run in the workers, and the fit may run inside the
         # sampler's wait: the pieces are given for workers=0 only.
         "pieces": {**pieces, "other": rest_us - sum(pieces.values())} if workers == 0 else None,
+        # The share had each fit taken its multiply-adds at the Gram's rate (workers=0 only).
+        "share_fit_at_floor": at_floor_share(
+            critical_env, steady_wall, done["fit"], done["fit_madds"] / madd_rate
+        ),
         "ep_len": float(algo.last_log.get("rollout/ep_len_mean", math.nan)),
         "stopped": stopped,
     }
@@ -269,8 +329,9 @@ def main() -> None:
         print(f"# {touch_free_memory()}", flush=True)
     print(f"# load average before: {os.getloadavg()[0]:.2f}", flush=True)
     print("| task | method | workers | window | ep. length | probes | wall (s) | env µs/probe "
-          "| rest µs/probe | sampling | fit | passes | other | share outside | note |")  # fmt: skip
-    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+          "| rest µs/probe | sampling | fit | passes | other | share outside "
+          "| with the fit at its floor | note |")  # fmt: skip
+    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     misses = []
     started = time.perf_counter()
     for task in tasks:
@@ -284,10 +345,11 @@ def main() -> None:
                         f"{pieces[k]:.1f}" if k in pieces else ""
                         for k in ("sampling", "fit", "passes", "other")
                     )
+                    at_floor = f"{100 * r['share_fit_at_floor']:.1f} %" if pieces else ""
                     print(
                         f"| {task} | {method} | {w} | {window} | {r['ep_len']:.0f} "
                         f"| {r['probes']:,.0f} | {r['wall']:.1f} | {r['env_us']:.0f} "
-                        f"| {r['rest_us']:.1f} | {split} | {share} | {r['note']} |",
+                        f"| {r['rest_us']:.1f} | {split} | {share} | {at_floor} | {r['note']} |",
                         flush=True,
                     )
                     if w == 0 and r["valid"] and not r["share"] < TARGET:

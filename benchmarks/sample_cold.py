@@ -16,6 +16,11 @@ calls a way in five alternated rounds: back to back; with the env's physics betw
 (``mujoco.mj_step`` for one env step's frames, reset every 30 steps as an early episode ends);
 and with the env's own ``env.step`` between two calls (reset when the episode ends). It prints
 each way's median over the rounds of the per-round medians.
+
+With ``--env`` and ``--path-point``: ``set_params_along``, which HAPG's sampler calls once an
+episode to put the policy at the trajectory's point θ + a·v of the path, for the env's Table 1
+net, 300 calls a way in five alternated rounds: back to back, and after an early episode's
+22 ``env.step`` calls (zero actions) in between.
 """
 
 from __future__ import annotations
@@ -106,12 +111,54 @@ def between_env_steps(env_id: str) -> None:
             )
 
 
+def path_point_between_episodes(env_id: str) -> None:
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
+    task = next((t for t in TABLE_1.values() if t.env_id == env_id), None)
+    policy = GaussianMLPPolicy(obs_dim, act_dim, task.hidden_sizes if task else (64, 64), seed=0)
+    theta = policy.get_params()
+    direction = np.random.default_rng(0).standard_normal(theta.size) * 1e-3
+    zero = np.zeros(act_dim)
+    env.reset(seed=0)
+
+    def timed(episode_steps: int) -> float:
+        times = []
+        for _ in range(300):
+            for _ in range(episode_steps):
+                _, _, terminated, truncated, _ = env.step(zero)
+                if terminated or truncated:
+                    env.reset()
+            started = time.perf_counter()
+            policy.set_params_along(theta, direction, 0.3)
+            times.append(time.perf_counter() - started)
+        return float(np.median(times))
+
+    ways = {"back to back": 0, "after 22 env.step calls": 22}
+    medians: dict[str, list[float]] = {way: [] for way in ways}
+    for _ in range(5):
+        for way, steps in ways.items():
+            medians[way].append(timed(steps))
+    for way, values in medians.items():
+        print(
+            f"{env_id}, {theta.size} parameters: set_params_along {way}: "
+            f"{1e6 * statistics.median(values):.1f} µs "
+            f"(rounds {', '.join(f'{1e6 * v:.1f}' for v in values)})"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description="A stepper's step, hot and after other work.")
     parser.add_argument("--env", default=None, help="a MuJoCo env id (default: memory traffic)")
+    parser.add_argument(
+        "--path-point", action="store_true", help="time set_params_along instead (with --env)"
+    )
     args = parser.parse_args()
     if args.env is None:
+        if args.path_point:
+            parser.error("--path-point needs --env")
         traffic_sizes()
+    elif args.path_point:
+        path_point_between_episodes(args.env)
     else:
         between_env_steps(args.env)
 
