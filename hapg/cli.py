@@ -277,8 +277,7 @@ def _train(args: argparse.Namespace) -> int:
         # Named from the run's settings with its preset applied, as hapg compare names it.
         method = make_config(env, algo_name, preset=args.preset, seed=seed, **settings).method
         run_dir = args.out or Path("runs") / f"{label}-{method}-seed{seed}"
-        if run_dir.exists() and not run_dir.is_dir():
-            raise ValueError(f"--out {run_dir}: a file, not a folder; pick another --out")
+        _check_out_is_not_a_file(run_dir)
         if (run_dir / CHECKPOINT_NAME).exists():
             raise ValueError(
                 f"{run_dir} already holds a run; continue it with --resume {run_dir}, "
@@ -329,6 +328,12 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out_is_not_a_file(out: Path) -> None:
+    """A run folder given with --out may be new or a folder, not an existing file."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: a file, not a folder; pick another --out")
+
+
 def _resumed_run_dir(resume: Path, out: Path | None) -> Path:
     """Where ``--resume`` goes on: the run folder given, or the one that holds the checkpoint
     file given; a file saved outside a run folder (``model.save``) goes on in ``--out``."""
@@ -346,8 +351,7 @@ def _resumed_run_dir(resume: Path, out: Path | None) -> Path:
             f"--resume {resume}: this file is not in a run folder; give --out DIR, the "
             "folder the run goes on in"
         )
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: a file, not a folder; pick another --out")
+    _check_out_is_not_a_file(out)
     if holds_run(out):
         raise ValueError(
             f"--out {out}: this folder holds a run already; continue that one with "
