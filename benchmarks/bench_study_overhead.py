@@ -37,8 +37,9 @@ rest per probe (what a faster hapg could remove) and, with ``workers=0``, where 
 The last column but one, also for ``workers=0``, is the share the run would have had if each of
 its baseline fits had cost only its multiply-adds (the Gram matrix and the Cholesky factor) at
 the rate that a large fit's Gram matrix streams at, measured just before the window
-(:func:`gram_multiply_add_rate`). No fit gets there, so it bounds what a faster fit could
-gain: a cell that misses the target in that column too cannot be brought under it by the fit.
+(:func:`gram_multiply_add_rate`). A large primal fit, REINFORCE's 5000 rows, costs about that;
+the Cholesky and the smaller fits run slower. So the column says what the fit could gain at
+most: a cell that misses the target in that column too cannot be brought under it by the fit.
 
 ``--repeats 3`` measures each cell three times, back to back, and keeps the run of the median
 share, whose note gives all three: the host's speed moves by tens of percent from one minute to
@@ -159,8 +160,8 @@ def gram_multiply_add_rate(obs_dim: int = 348, rows: tuple[int, int] = (1000, 90
     difference of two primal fits' median times (of five) over the difference of their Gram
     matrices' f²n/2 multiply-adds. That is the rate the Gram matrix streams at, packing and
     features included, with the fixed costs (the Cholesky, the copies) left out; measured here,
-    in the same run, because the host's speed moves. Every fit's multiply-adds at this rate is
-    a floor that no fit reaches: the Cholesky and the small dual fits run slower."""
+    in the same run, because the host's speed moves. A large fit costs about its multiply-adds
+    at this rate; the Cholesky and the small dual fits run slower."""
     rng = np.random.default_rng(0)
     f = 2 * obs_dim + 4
     medians = []
