@@ -206,7 +206,8 @@ def window_steps(task: str) -> int:
 def measure(
     task: str, method: str, workers: int, window: str, step_scale: float = 1.0
 ) -> dict[str, Any]:
-    madd_rate = gram_multiply_add_rate()  # just before the window: the host's speed moves
+    # Just before the window, as the host's speed moves; for workers=0, the column's only rows.
+    madd_rate = gram_multiply_add_rate() if workers == 0 else math.nan
     env: Any = task if window == "early" else functools.partial(late_env, task)
     cls = ALGORITHMS[method]
     settings = {}
@@ -255,7 +256,7 @@ def measure(
         # With workers the rollouts run in the workers, and the fit may run inside the
         # sampler's wait: the pieces are given for workers=0 only.
         "pieces": {**pieces, "other": rest_us - sum(pieces.values())} if workers == 0 else None,
-        # The share had each fit taken its multiply-adds at the Gram's rate (workers=0 only).
+        # The share had each fit taken its multiply-adds at the Gram's rate.
         "share_fit_at_floor": at_floor_share(
             critical_env, steady_wall, done["fit"], done["fit_madds"] / madd_rate
         ),

@@ -55,6 +55,12 @@ def traffic_sizes() -> None:
         print(f"{kib:6d} KiB between calls: stepper.step median {1e6 * np.median(times):.2f} µs")
 
 
+def table_1_net(env_id: str) -> tuple[int, ...]:
+    """The hidden sizes of ``env_id``'s Table 1 policy, or 64-64 for an env not in Table 1."""
+    task = next((t for t in TABLE_1.values() if t.env_id == env_id), None)
+    return task.hidden_sizes if task else (64, 64)
+
+
 def between_env_steps(env_id: str) -> None:
     import mujoco
 
@@ -64,8 +70,7 @@ def between_env_steps(env_id: str) -> None:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
     low = np.asarray(env.action_space.low, dtype=np.float64)  # type: ignore[attr-defined]
     high = np.asarray(env.action_space.high, dtype=np.float64)  # type: ignore[attr-defined]
-    task = next((t for t in TABLE_1.values() if t.env_id == env_id), None)
-    nets = {"Table 1's": task.hidden_sizes if task else (64, 64), "8-unit": (8,)}
+    nets = {"Table 1's": table_1_net(env_id), "8-unit": (8,)}
     first, _ = env.reset(seed=0)
     calls = 3000
 
@@ -114,8 +119,7 @@ def between_env_steps(env_id: str) -> None:
 def path_point_between_episodes(env_id: str) -> None:
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
-    task = next((t for t in TABLE_1.values() if t.env_id == env_id), None)
-    policy = GaussianMLPPolicy(obs_dim, act_dim, task.hidden_sizes if task else (64, 64), seed=0)
+    policy = GaussianMLPPolicy(obs_dim, act_dim, table_1_net(env_id), seed=0)
     theta = policy.get_params()
     direction = np.random.default_rng(0).standard_normal(theta.size) * 1e-3
     zero = np.zeros(act_dim)
