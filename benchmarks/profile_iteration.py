@@ -13,6 +13,9 @@ wrapped pieces it calls took is left out) and its minor page faults a call. Ever
 counted from the end of the first iteration to the end of the last. The wrappers add about a
 microsecond a call. ``--no-tensorboard`` runs without TensorBoard events, for the logger's cost;
 ``--cold-memory`` skips writing the free memory first (see benchmarks/warm_memory.py).
+``--write-seconds 0`` writes progress.csv and TensorBoard at every iteration's end
+(``hapg.logger.WRITE_SECONDS``), as hapg did before it queued the rows (it flushed the
+TensorBoard file every 5 s even then, and this flushes it every time), for the queue's gain.
 
 The names give what each piece is; "rollout outside env" is the rollout's time outside
 env.step and env.reset, "the rest" the window's wall time less the env's and every piece's.
@@ -54,6 +57,9 @@ def main() -> None:
     )
     parser.add_argument("--no-tensorboard", action="store_true")
     parser.add_argument("--cold-memory", action="store_true", help="as in bench_study_overhead.py")
+    parser.add_argument(
+        "--write-seconds", type=float, default=None, help="hapg.logger.WRITE_SECONDS for the run"
+    )
     args = parser.parse_args()
     hapg.set_num_threads(1)
     if not args.cold_memory:
@@ -62,6 +68,8 @@ def main() -> None:
         study.window_steps = lambda task: args.probes  # type: ignore[assignment]
     if args.no_tensorboard:
         logger._tensorboard_writer = lambda folder: None  # type: ignore[assignment]
+    if args.write_seconds is not None:
+        logger.WRITE_SECONDS = args.write_seconds
 
     counting = [False]
     calls: dict[str, list[tuple[float, int]]] = defaultdict(list)  # (own seconds, faults)
@@ -109,7 +117,7 @@ def main() -> None:
         (recursion.VarianceReduced, ["_iteration", "_importance_correction",
                                      "_hessian_correction", "_fresh_gradient"]),
         (sampling.Sampler, ["submit", "collect"]),
-        (logger.Logger, ["dump"]),
+        (logger.Logger, ["dump", "write_pending"]),
     ]:  # fmt: skip
         for name in names:
             wrap(owner, name, name)
@@ -128,8 +136,9 @@ def main() -> None:
     base.Algorithm.learn = learn_marked  # type: ignore[method-assign]
     r = study.measure(args.task, args.method, 0, "early", step_scale=args.step_scale)
     print(f"# {args.task} {args.method}, step × {args.step_scale:g}, {r['probes']:,} probes, "
-          f"tensorboard {'off' if args.no_tensorboard else 'on'}: env {r['env_us']:.1f} µs "
-          f"a probe, the rest {r['rest_us']:.2f}, share outside {100 * r['share']:.1f} %")  # fmt: skip
+          f"tensorboard {'off' if args.no_tensorboard else 'on'}, rows written every "
+          f"{logger.WRITE_SECONDS:g} s: env {r['env_us']:.1f} µs a probe, the rest "
+          f"{r['rest_us']:.2f}, share outside {100 * r['share']:.1f} %")  # fmt: skip
     last = marks[-1][1]  # calls up to the last mark
     rows, accounted = [], 0.0
     for label, values in calls.items():

@@ -1,7 +1,9 @@
 """A small logger with stable-baselines3's namespaced keys, written to stdout, CSV and TensorBoard.
 
-Keys are recorded for one iteration, then :meth:`Logger.dump` writes them all at once. There is
-no global state: each run owns its logger.
+Keys are recorded for one iteration, then :meth:`Logger.dump` ends the iteration's row. The
+stdout table is printed at once; the rows go to progress.csv and TensorBoard every few seconds
+(:data:`WRITE_SECONDS`), before every checkpoint, and when the run ends. There is no global
+state: each run owns its logger.
 """
 
 from __future__ import annotations
@@ -19,7 +21,12 @@ from typing import Any, BinaryIO, TextIO
 
 from hapg import _core
 
-TENSORBOARD_FLUSH_SECONDS = 5.0
+#: How often the rows of finished iterations go to progress.csv and TensorBoard, in seconds:
+#: as fresh as TensorBoard's own reload interval. Written one by one, at the end of every
+#: iteration, they ran on caches that the env's steps had just filled: a row of Reacher's took
+#: 151 µs a call so, a tenth of a single-loop method's iteration outside the env
+#: (benchmarks/results_study_overhead.txt).
+WRITE_SECONDS = 5.0
 
 
 class Logger:
@@ -47,8 +54,9 @@ class Logger:
         self._csv: csv.DictWriter[str] | None = None
         self._csv_keys: list[str] | None = None
         self._tensorboard: _TensorBoard | None = None
-        self._tensorboard_flushed = 0.0
-        self._tensorboard_pending: list[tuple[int, dict[str, float]]] = []
+        self._written_at = time.monotonic()
+        # The rows dumped but not yet written: (step, the iteration's values).
+        self._pending: list[tuple[int, dict[str, Any]]] = []
         if folder is None:
             return
         path = folder / "progress.csv"
@@ -79,56 +87,58 @@ class Logger:
         self.values[key] = value
 
     def dump(self, step: int, show: bool = True) -> None:
-        """Write the current iteration's values everywhere (the table only if ``show``), then
-        clear them."""
+        """End the current iteration's row: print the table (if ``show``), queue the row for
+        progress.csv and TensorBoard, and clear the values. Queued rows are written once
+        :data:`WRITE_SECONDS` have passed since the last write, or by :meth:`write_pending`."""
         if self.verbose and show:
             self._write(format_table(self.values))
-        if self._csv_file is not None:
-            if self._csv is None:
-                if self._csv_keys is None:
-                    self._csv_keys = list(self.values)
-                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
-                    self._csv.writeheader()
-                else:
-                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
-            self._csv.writerow({k: self.values.get(k, "") for k in self._csv_keys or []})
-            self._csv_file.flush()
-            self.rows_written += 1
-        if self._tensorboard is not None:
-            scalars = {k: v for k, v in self.values.items() if isinstance(v, (int, float))}
-            self._tensorboard_pending.append((step, scalars))
-            if len(self._tensorboard_pending) > 1:  # nobody wrote the last one: no idle core
+        if self._csv_file is not None or self._tensorboard is not None:
+            self._pending.append((step, self.values))
+            if self._csv_file is not None:
+                self.rows_written += 1  # what a checkpoint saved now counts as in the log
+            if time.monotonic() - self._written_at >= WRITE_SECONDS:
                 self.write_pending()
         self.values = {}
 
     def write_pending(self) -> None:
-        """Write the TensorBoard events that :meth:`dump` queued.
+        """Write the queued rows to progress.csv and TensorBoard, and hand them to the OS.
 
-        A dump queues its own events and writes any older ones: writing costs a fraction of a
-        millisecond per iteration (see :class:`_TensorBoard`), and the training loop calls this
-        while the sampler waits for its last worker, when a core is idle. With fewer than two
-        workers that moment never comes, and each dump writes the iteration before it.
-        :meth:`close` writes what is left.
+        The run calls this before it saves a checkpoint, so that progress.csv holds every row
+        the checkpoint counts, and while the sampler waits for its last worker, when a core is
+        idle; :meth:`dump` calls it every :data:`WRITE_SECONDS`, and :meth:`close` at the end.
         """
-        if self._tensorboard is None:
+        pending, self._pending = self._pending, []
+        self._written_at = time.monotonic()
+        if not pending:
             return
-        for step, scalars in self._tensorboard_pending:
-            self._tensorboard.add_scalars(step, scalars)
-        self._tensorboard_pending = []
-        # Handed to the OS every few seconds, as fresh as TensorBoard's own reload interval.
-        if time.monotonic() - self._tensorboard_flushed > TENSORBOARD_FLUSH_SECONDS:
+        if self._csv_file is not None:
+            if self._csv is None:
+                if self._csv_keys is None:
+                    self._csv_keys = list(pending[0][1])
+                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
+                    self._csv.writeheader()
+                else:
+                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
+            keys = self._csv_keys or []
+            self._csv.writerows({k: values.get(k, "") for k in keys} for _, values in pending)
+            self._csv_file.flush()
+        if self._tensorboard is not None:
+            for step, values in pending:
+                scalars = {k: v for k, v in values.items() if isinstance(v, (int, float))}
+                self._tensorboard.add_scalars(step, scalars)
             self._tensorboard.flush()
-            self._tensorboard_flushed = time.monotonic()
 
     def close(self) -> None:
-        """Close the files."""
-        if self._csv_file is not None:
-            self._csv_file.close()
-            self._csv_file = None
-        if self._tensorboard is not None:
+        """Write the queued rows and close the files (closed even if the write fails)."""
+        try:
             self.write_pending()
-            self._tensorboard.close()
-            self._tensorboard = None
+        finally:
+            if self._csv_file is not None:
+                self._csv_file.close()
+                self._csv_file = None
+            if self._tensorboard is not None:
+                self._tensorboard.close()
+                self._tensorboard = None
 
 
 def format_table(values: dict[str, Any]) -> str:

@@ -502,6 +502,49 @@ def test_the_log_of_a_resumed_run_is_cut_to_its_checkpoint_and_otherwise_left_al
     assert not list(tmp_path.glob("*.tmp"))  # no temp file left
 
 
+def test_rows_are_written_every_few_seconds_and_when_the_log_closes(tmp_path, monkeypatch):
+    # A clock the test moves: rows queue until WRITE_SECONDS have passed since the last write.
+    import hapg.logger as logging
+
+    now = [100.0]
+    monkeypatch.setattr(logging.time, "monotonic", lambda: now[0])
+    log = logging.Logger(tmp_path, verbose=0)
+    path = tmp_path / "progress.csv"
+    for i in range(3):
+        log.record("train/x", i)
+        log.dump(i)
+    assert path.read_text() == ""  # nothing due yet
+    assert log.rows_written == 3  # counted when dumped: what a checkpoint now would count
+    now[0] += logging.WRITE_SECONDS
+    log.record("train/x", 3)
+    log.dump(3)
+    assert path.read_text().splitlines() == ["train/x", "0", "1", "2", "3"]
+    log.record("train/x", 4)
+    log.dump(4)
+    log.close()
+    assert path.read_text().splitlines()[-1] == "4"
+
+
+def test_progress_csv_holds_every_row_a_checkpoint_counts_when_it_is_saved(tmp_path):
+    # A run of a second or two writes no row on the clock: only the checkpoints make the log
+    # catch up. A process killed just after a save must leave the rows the checkpoint counts.
+    from hapg.algos.base import Algorithm
+
+    run_dir = tmp_path / "run"
+    on_disk: list[tuple[int, int]] = []
+    save = Algorithm._save
+
+    def save_and_count(self, path, keep_previous):
+        save(self, path, keep_previous)
+        with (run_dir / "progress.csv").open() as f:
+            on_disk.append((self._csv_rows, len(list(csv.DictReader(f)))))
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(Algorithm, "_save", save_and_count)
+        _small(hapg.REINFORCE, run_dir, checkpoint_every=1).learn(4 * 400)
+    assert on_disk[:4] == [(1, 1), (2, 2), (3, 3), (4, 4)]
+
+
 def test_a_self_normalized_batch_whose_weights_are_all_zero_stops_the_run(tmp_path):
     # With the snapshot's log-std at −400, every trajectory has probability 0 there: each
     # log-weight is −∞, and the core refuses to normalize weights that are all 0. That is the

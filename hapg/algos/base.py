@@ -280,8 +280,8 @@ class Algorithm:
         worker still steps is weighed at once, and summed too unless the sum needs the whole
         batch (``center``, or ``whole_batch`` for self-normalized weights), on this thread
         alone: one core is idle then. (Its weighing completes the baseline's deferred fit on
-        the previous batch first.) After the first such part, the previous iteration's
-        TensorBoard events are written, on the same core. The remaining parts are weighed and
+        the previous batch first.) After the first such part, the logger's queued rows are
+        written to progress.csv and TensorBoard, on the same core. The remaining parts are weighed and
         summed when the last comes back, on every thread; a sum that needs the whole batch is
         one call on it.
 
@@ -606,6 +606,8 @@ class Algorithm:
         just saved; a run resumed from checkpoint-previous.npz does not know what
         checkpoint.npz holds, and keeps the fallback it has)."""
         assert self.run_dir is not None
+        if self.logger is not None:  # progress.csv first: it must hold every row counted here
+            self.logger.write_pending()
         saved = self._saved_iteration
         earlier = saved is not None and saved != self.iteration
         self._save(self.run_dir / CHECKPOINT_NAME, keep_previous=earlier)
