@@ -22,7 +22,9 @@ temporary run folder (progress.csv and checkpoints, as in a study).
 The share is measured along the run's critical path, as bench_training_share.py's is:
 1 − (env.step and env.reset time of each sample call's slowest worker) / wall time, from the
 end of the first iteration to the end of the window (start-up and imports excluded). With
-``workers=0`` that is the main process's own time in env.step and env.reset.
+``workers=0`` that is the main process's own time in env.step and env.reset. The window's last
+iteration ends with a write of the logger's queued rows (``Logger.write_pending``), which a run
+makes every 5 seconds and a window of a few seconds would otherwise leave out.
 
 Every task and method with ``--workers 0`` took 8.5 minutes on the 2-core Zen 5 VM of
 benchmarks/results_study_overhead.txt. Each row also gives the env time per probe, the
@@ -222,6 +224,8 @@ def measure(
         marks: list[tuple[float, int, float, dict[str, float]]] = []
 
         def note(a: hapg.algos.Algorithm) -> None:
+            if a.num_timesteps >= window_steps(task) and a.logger is not None:
+                a.logger.write_pending()  # the window's rows, as the run writes them every 5 s
             now = time.perf_counter()
             marks.append((now, a.num_timesteps, a.last_log["time/env_seconds"], dict(totals)))
             counting[0] = True

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import math
 import os
 import socket
@@ -23,9 +24,10 @@ from hapg import _core
 
 #: How often the rows of finished iterations go to progress.csv and TensorBoard, in seconds:
 #: as fresh as TensorBoard's own reload interval. Written one by one, at the end of every
-#: iteration, they ran on caches that the env's steps had just filled: a row of Reacher's took
-#: 151 µs a call so, a tenth of a single-loop method's iteration outside the env
-#: (benchmarks/results_study_overhead.txt).
+#: iteration, they ran on caches that the env's steps had just filled: on Reacher, a row of
+#: STORM-PG's or IS-MBPG's took 137-189 µs so, 0.3-0.4 µs a probe of their 500-probe
+#: iterations (`python benchmarks/profile_iteration.py ... --write-seconds 0`, in
+#: benchmarks/results_study_overhead.txt).
 WRITE_SECONDS = 5.0
 
 
@@ -51,12 +53,15 @@ class Logger:
         self.rows_written = 0
         self._write = write or (lambda text: print(text, file=sys.stdout))
         self._csv_file: TextIO | None = None
-        self._csv: csv.DictWriter[str] | None = None
         self._csv_keys: list[str] | None = None
         self._tensorboard: _TensorBoard | None = None
         self._written_at = time.monotonic()
-        # The rows dumped but not yet written: (step, the iteration's values).
-        self._pending: list[tuple[int, dict[str, Any]]] = []
+        # The rows dumped but not yet written, for each output: (step, wall time, values).
+        self._csv_queue: list[dict[str, Any]] = []
+        self._tensorboard_queue: list[tuple[int, float, dict[str, Any]]] = []
+        # Set once a write to progress.csv failed: what the file holds is unknown from then on,
+        # so no later write (and no checkpoint, which writes first) may count on it.
+        self._csv_failed: OSError | None = None
         if folder is None:
             return
         path = folder / "progress.csv"
@@ -92,46 +97,72 @@ class Logger:
         :data:`WRITE_SECONDS` have passed since the last write, or by :meth:`write_pending`."""
         if self.verbose and show:
             self._write(format_table(self.values))
-        if self._csv_file is not None or self._tensorboard is not None:
-            self._pending.append((step, self.values))
-            if self._csv_file is not None:
-                self.rows_written += 1  # what a checkpoint saved now counts as in the log
-            if time.monotonic() - self._written_at >= WRITE_SECONDS:
-                self.write_pending()
+        if self._csv_file is not None:
+            self._csv_queue.append(self.values)
+            self.rows_written += 1  # what a checkpoint saved now counts as in the log
+        if self._tensorboard is not None:
+            self._tensorboard_queue.append((step, time.time(), self.values))
         self.values = {}
+        if time.monotonic() - self._written_at >= WRITE_SECONDS:
+            self.write_pending()
 
     def write_pending(self) -> None:
         """Write the queued rows to progress.csv and TensorBoard, and hand them to the OS.
 
         The run calls this before it saves a checkpoint, so that progress.csv holds every row
-        the checkpoint counts, and while the sampler waits for its last worker, when a core is
-        idle; :meth:`dump` calls it every :data:`WRITE_SECONDS`, and :meth:`close` at the end.
+        the checkpoint counts, and, with two or more workers, while the sampler waits for its
+        last one, when a core is idle; :meth:`dump` calls it every :data:`WRITE_SECONDS`, and
+        :meth:`close` at the end. A failed write of progress.csv raises, here and at every
+        later call: what the file holds is unknown, and no checkpoint may count on it.
         """
-        pending, self._pending = self._pending, []
         self._written_at = time.monotonic()
-        if not pending:
-            return
         if self._csv_file is not None:
-            if self._csv is None:
-                if self._csv_keys is None:
-                    self._csv_keys = list(pending[0][1])
-                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
-                    self._csv.writeheader()
-                else:
-                    self._csv = csv.DictWriter(self._csv_file, fieldnames=self._csv_keys)
-            keys = self._csv_keys or []
-            self._csv.writerows({k: values.get(k, "") for k in keys} for _, values in pending)
+            if self._csv_failed is not None:
+                raise OSError(
+                    f"progress.csv: an earlier write failed ({self._csv_failed}); the rows "
+                    "since the last checkpoint are not all in it"
+                ) from self._csv_failed
+            if self._csv_queue:
+                self._write_csv_rows()
+        self._write_tensorboard_rows()
+
+    def _write_tensorboard_rows(self) -> None:
+        """The queued rows as events, each stamped with the time it was dumped."""
+        if self._tensorboard is None or not self._tensorboard_queue:
+            return
+        queue, self._tensorboard_queue = self._tensorboard_queue, []
+        for step, wall_time, values in queue:
+            scalars = {k: v for k, v in values.items() if isinstance(v, (int, float))}
+            self._tensorboard.add_scalars(step, scalars, wall_time)
+        self._tensorboard.flush()
+
+    def _write_csv_rows(self) -> None:
+        """The queued rows, formatted first and handed to the file in one write."""
+        assert self._csv_file is not None
+        text = io.StringIO()
+        if self._csv_keys is None:  # a log of its own: the header comes first
+            self._csv_keys = list(self._csv_queue[0])
+            csv.DictWriter(text, fieldnames=self._csv_keys).writeheader()
+        keys = self._csv_keys
+        writer = csv.DictWriter(text, fieldnames=keys)
+        writer.writerows({k: values.get(k, "") for k in keys} for values in self._csv_queue)
+        try:
+            self._csv_file.write(text.getvalue())
             self._csv_file.flush()
-        if self._tensorboard is not None:
-            for step, values in pending:
-                scalars = {k: v for k, v in values.items() if isinstance(v, (int, float))}
-                self._tensorboard.add_scalars(step, scalars)
-            self._tensorboard.flush()
+        except OSError as e:
+            self._csv_failed = e
+            raise
+        self._csv_queue = []
 
     def close(self) -> None:
-        """Write the queued rows and close the files (closed even if the write fails)."""
+        """Write the queued rows and close the files (closed even if the write fails). After a
+        failed write of progress.csv, which raised when it happened, only TensorBoard's rows
+        are written."""
         try:
-            self.write_pending()
+            if self._csv_failed is None:
+                self.write_pending()
+            else:
+                self._write_tensorboard_rows()
         finally:
             if self._csv_file is not None:
                 self._csv_file.close()
@@ -190,10 +221,14 @@ class _TensorBoard:
         if self.file.tell() == 0:
             self._write(_event(time.time(), 0, file_version="brain.Event:2"))
 
-    def add_scalars(self, step: int, scalars: dict[str, float]) -> None:
-        """One event at ``step`` with every scalar of ``scalars``."""
+    def add_scalars(
+        self, step: int, scalars: dict[str, float], wall_time: float | None = None
+    ) -> None:
+        """One event at ``step`` with every scalar of ``scalars``, stamped ``wall_time`` (the
+        time the values were logged; by default, now)."""
         if scalars:
-            self._write(_event(time.time(), step, scalars=scalars))
+            when = time.time() if wall_time is None else wall_time
+            self._write(_event(when, step, scalars=scalars))
 
     def _write(self, event: bytes) -> None:
         length = struct.pack("<Q", len(event))

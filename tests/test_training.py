@@ -521,8 +521,35 @@ def test_rows_are_written_every_few_seconds_and_when_the_log_closes(tmp_path, mo
     assert path.read_text().splitlines() == ["train/x", "0", "1", "2", "3"]
     log.record("train/x", 4)
     log.dump(4)
+    assert path.read_text().splitlines()[-1] == "3"  # the clock starts again at each write
     log.close()
     assert path.read_text().splitlines()[-1] == "4"
+
+
+def test_tensorboard_events_keep_the_time_their_row_was_logged(tmp_path, monkeypatch):
+    # Queued for seconds, each event still carries the wall time of its own iteration.
+    pytest.importorskip("tensorboardX")
+    from tensorboardX.proto.event_pb2 import Event
+
+    import hapg.logger as logging
+
+    wall = [1000.0]
+    monkeypatch.setattr(logging.time, "time", lambda: wall[0])
+    log = logging.Logger(tmp_path, verbose=0)
+    for i in range(3):
+        log.record("train/x", float(i))
+        log.dump(i + 1)
+        wall[0] += 2.5
+    log.close()
+    (events,) = (tmp_path / "tensorboard").glob("events.out.tfevents.*")
+    data, times, i = events.read_bytes(), [], 0
+    while i < len(data):
+        (length,) = struct.unpack("<Q", data[i : i + 8])
+        event = Event.FromString(data[i + 12 : i + 12 + length])
+        if event.summary.value:
+            times.append((event.step, event.wall_time))
+        i += 16 + length
+    assert times == [(1, 1000.0), (2, 1002.5), (3, 1005.0)]
 
 
 def test_progress_csv_holds_every_row_a_checkpoint_counts_when_it_is_saved(tmp_path):
@@ -536,13 +563,59 @@ def test_progress_csv_holds_every_row_a_checkpoint_counts_when_it_is_saved(tmp_p
 
     def save_and_count(self, path, keep_previous):
         save(self, path, keep_previous)
-        with (run_dir / "progress.csv").open() as f:
+        with (self.run_dir / "progress.csv").open() as f:
             on_disk.append((self._csv_rows, len(list(csv.DictReader(f)))))
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(Algorithm, "_save", save_and_count)
+        model = _small(hapg.REINFORCE, tmp_path / "saving", checkpoint_every=100)
+        model.learn(3 * 400, callback=lambda m: m.save(tmp_path / "saved.npz"))  # save() too
         _small(hapg.REINFORCE, run_dir, checkpoint_every=1).learn(4 * 400)
-    assert on_disk[:4] == [(1, 1), (2, 2), (3, 3), (4, 4)]
+    assert on_disk[:3] == [(1, 1), (2, 2), (3, 3)]  # model.save in the callback
+    assert on_disk[4:8] == [(1, 1), (2, 2), (3, 3), (4, 4)]  # the run's own checkpoints
+
+
+def test_a_failed_write_of_progress_csv_keeps_every_checkpoint_true_to_it(tmp_path, monkeypatch):
+    # Each iteration's callback saves the model, which writes the queued rows first; every
+    # second iteration the run saves its checkpoint too. The disk fills at the third write,
+    # the callback's save at iteration 3. The run stops with the OSError, and the checkpoint
+    # it saves on the way out must not count the row the file may lack: it cannot be saved,
+    # and the run folder keeps iteration 2's.
+    import hapg.logger as logging
+
+    writes = [0]
+    open_file = logging.Path.open
+
+    class FillsUp:
+        def __init__(self, file):
+            self.file = file
+
+        def write(self, text):
+            writes[0] += 1
+            if writes[0] == 3:
+                self.file.write(text[: len(text) // 2])  # half of it reached the disk
+                raise OSError(28, "No space left on device")
+            return self.file.write(text)
+
+        def __getattr__(self, name):
+            return getattr(self.file, name)
+
+    def opened(path, *args, **kwargs):
+        f = open_file(path, *args, **kwargs)
+        return FillsUp(f) if path.name == "progress.csv" and args[:1] == ("a",) else f
+
+    monkeypatch.setattr(logging.Path, "open", opened)
+    run_dir, said = tmp_path / "run", []
+    model = _small(hapg.REINFORCE, run_dir)  # a checkpoint every 2 iterations
+    model._print = said.append
+    with pytest.raises(OSError, match="No space left"):
+        model.learn(6 * 400, callback=lambda m: m.save(tmp_path / "saved.npz"))
+    assert load_checkpoint(run_dir)[1]["iteration"] == 2
+    assert load_checkpoint(run_dir)[1]["csv_rows"] == 2
+    assert any("could not save the checkpoint" in line for line in said)
+    with (run_dir / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["time/iterations"] for r in rows[:2]] == ["1", "2"]  # then half a row
 
 
 def test_a_self_normalized_batch_whose_weights_are_all_zero_stops_the_run(tmp_path):

@@ -281,9 +281,9 @@ class Algorithm:
         batch (``center``, or ``whole_batch`` for self-normalized weights), on this thread
         alone: one core is idle then. (Its weighing completes the baseline's deferred fit on
         the previous batch first.) After the first such part, the logger's queued rows are
-        written to progress.csv and TensorBoard, on the same core. The remaining parts are weighed and
-        summed when the last comes back, on every thread; a sum that needs the whole batch is
-        one call on it.
+        written to progress.csv and TensorBoard, on the same core. The remaining parts are
+        weighed and summed when the last comes back, on every thread; a sum that needs the
+        whole batch is one call on it.
 
         The parts' sums are added in worker order, so the result does not depend on which
         worker came back first. With no workers or one, there is one part, the batch.
@@ -303,7 +303,8 @@ class Algorithm:
             with _on_this_thread_only():
                 weigh(i, part)
             if first and self.logger is not None:
-                self.logger.write_pending()
+                with _signals_deferred():  # a Ctrl-C must not cut a row in half
+                    self.logger.write_pending()
 
         if request is None:
             request = self._batch_request()
@@ -606,8 +607,6 @@ class Algorithm:
         just saved; a run resumed from checkpoint-previous.npz does not know what
         checkpoint.npz holds, and keeps the fallback it has)."""
         assert self.run_dir is not None
-        if self.logger is not None:  # progress.csv first: it must hold every row counted here
-            self.logger.write_pending()
         saved = self._saved_iteration
         earlier = saved is not None and saved != self.iteration
         self._save(self.run_dir / CHECKPOINT_NAME, keep_previous=earlier)
@@ -615,6 +614,8 @@ class Algorithm:
         self._saved_at = time.monotonic()
 
     def _save(self, path: Path, keep_previous: bool) -> None:
+        if self.logger is not None:  # progress.csv first: it must hold every row counted here
+            self.logger.write_pending()
         state = self._get_state()
         arrays = {"theta": state["theta"]}
         arrays |= {f"baseline/{k}": v for k, v in state["baseline"].items()}
