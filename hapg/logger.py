@@ -207,8 +207,9 @@ class _TensorBoard:
 
     hapg encodes the few messages it writes itself (:func:`_event`), so it needs no protocol
     buffer library: a test compares the bytes with tensorboardX's classes'. The CRCs are the
-    core's. An event of 25 scalars took 39–45 µs to write with tensorboardX's classes and
-    takes 14–17 µs so, in two runs of ``python benchmarks/bench_logger.py`` (medians).
+    core's. An event of 25 scalars takes 9–17 µs to write so, and took 25–46 µs with
+    tensorboardX's classes, in four runs of ``python benchmarks/bench_logger.py`` (medians;
+    benchmarks/results_logger.txt).
     tensorboardX's own SummaryWriter was slower still: it hands each event to a writer thread
     that computes the CRCs in Python while it holds the GIL, and the run's thread waited for it.
     """
