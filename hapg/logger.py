@@ -25,9 +25,9 @@ from hapg import _core
 #: How often the rows of finished iterations go to progress.csv and TensorBoard, in seconds:
 #: as fresh as TensorBoard's own reload interval. Written one by one, at the end of every
 #: iteration, they ran on caches that the env's steps had just filled: on Reacher, a row of
-#: STORM-PG's or IS-MBPG's took 137-189 µs so, 0.3-0.4 µs a probe of their 500-probe
-#: iterations (`python benchmarks/profile_iteration.py ... --write-seconds 0`, in
-#: benchmarks/results_study_overhead.txt).
+#: STORM-PG's or IS-MBPG's took 137-189 µs so, 0.27-0.38 µs a probe of their 500-probe
+#: iterations (`python benchmarks/profile_iteration.py Reacher-v5 stormpg --step-scale 0.01
+#: --probes 60000 --write-seconds 0`, and ismbpg; benchmarks/results_study_overhead.txt).
 WRITE_SECONDS = 5.0
 
 
@@ -140,11 +140,12 @@ class Logger:
         """The queued rows, formatted first and handed to the file in one write."""
         assert self._csv_file is not None
         text = io.StringIO()
-        if self._csv_keys is None:  # a log of its own: the header comes first
-            self._csv_keys = list(self._csv_queue[0])
-            csv.DictWriter(text, fieldnames=self._csv_keys).writeheader()
-        keys = self._csv_keys
+        # A log of its own is headed by its first row's keys.
+        keys = list(self._csv_queue[0]) if self._csv_keys is None else self._csv_keys
         writer = csv.DictWriter(text, fieldnames=keys)
+        if self._csv_keys is None:
+            writer.writeheader()
+            self._csv_keys = keys
         writer.writerows({k: values.get(k, "") for k in keys} for values in self._csv_queue)
         try:
             self._csv_file.write(text.getvalue())
